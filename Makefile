@@ -1,0 +1,61 @@
+# quaketag: two commands set up a fresh machine.
+#   make demo   create .venv, install quaketag, run the main job end to end
+#   make test   create .venv, install with dev extras, lint and run the tests
+# Both are idempotent: the venv is reinstalled only when pyproject.toml changes.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+DEMO_OUT ?= demo-out
+GROUND_MOTIONS ?= ../shared/data/ground_motions
+
+# System libraries openseespy (the simulator's building model) links against.
+SYSTEM_PACKAGES := libblas3 liblapack3
+
+.PHONY: demo test lint bench system-deps clean
+
+$(VENV)/.installed-runtime: pyproject.toml | system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[sim]'
+	touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@ $(VENV)/.installed-runtime
+
+system-deps:
+	@missing=""; for p in $(SYSTEM_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing system packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else \
+	    echo "missing system packages:$$missing"; \
+	    echo "run: sudo apt-get update && sudo apt-get install -y$$missing"; exit 1; \
+	  fi; \
+	fi
+
+demo: $(VENV)/.installed-runtime
+	$(VENV)/bin/quaketag demo --out $(DEMO_OUT)
+
+test: $(VENV)/.installed-dev
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	QUAKETAG_GROUND_MOTIONS=$(GROUND_MOTIONS) $(PY) -m pytest -q
+
+lint: $(VENV)/.installed-dev
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+bench: $(VENV)/.installed-dev
+	$(PY) -m bench.friction_models
+	$(PY) -m bench.sliding_spectra --ground-motions $(GROUND_MOTIONS)
+	$(PY) -m bench.sampling_rate
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache

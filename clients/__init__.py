@@ -1,0 +1,1 @@
+"""Programs that play the phones' side: the simulator and the replay client."""

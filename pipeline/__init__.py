@@ -1,0 +1,1 @@
+"""quaketag's numeric chain: a pure library over numpy arrays (no service imports)."""

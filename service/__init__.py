@@ -1,0 +1,1 @@
+"""The quaketag service: ingest, per-building workers, store, REST API."""
