@@ -1,0 +1,464 @@
+"""Readers for recorded phone files and building descriptions (CONTRACT §1-2).
+
+Three recording formats are read, told apart by the CSV's header line:
+
+``contract``
+    ``time_s,ax_mps2,ay_mps2,az_mps2``; UNIX epoch stamps as the phone wrote
+    them (CONTRACT §1).
+``phyphox``
+    ``"Time (s)","Acceleration x (m/s^2)","Acceleration y (m/s^2)","Acceleration z (m/s^2)"``,
+    time in seconds from the start. phyphox's "Acceleration with g" export
+    usually adds a fifth ``"Absolute acceleration (m/s^2)"`` column, which is
+    derived from the other three and ignored. Besides the comma/decimal-point
+    CSV of the contract, the app's export dialog offers tab- and
+    semicolon-separated variants (the latter with decimal commas); those are
+    read too.
+``sensor-kinetics``
+    Sensor Kinetics Pro, the app of the seed's experiments (seed Ch. 4):
+    ``time,X_value,Y_value,Z_value``, time in seconds from the start, or its
+    locale variant with ``;`` separators and ``,`` decimal marks. Its values
+    are m/s^2: the app shows Android's accelerometer events, whose unit is
+    m/s^2, and no g export option is known, so no unit option is offered. A
+    file whose median |a| is near 1 instead of near g gets a warning (see
+    ``PhoneRecording.warnings``) rather than a silent factor of 9.8.
+
+For the two app formats the metadata must give ``start_epoch_s``: the stamps
+become ``start_epoch_s + time``.
+
+Stamps are kept exactly as written and in file order (never sorted): one
+output row per input row is a contract promise of later steps (``quaketag
+slip``). Cleaning repeated, backwards and bursty stamps is
+:func:`pipeline.resample.clean_stamps`' job.
+
+Errors are ``ValueError`` with a sentence naming the file and the problem;
+:func:`read_folder` turns a phone's error into a failure entry and goes on
+with the other phones (one bad phone never stops a building).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import contract
+from pipeline.units import STANDARD_GRAVITY_M_S2
+
+__all__ = [
+    "SOURCE_FORMATS",
+    "Building",
+    "FolderReading",
+    "PhoneMetadata",
+    "PhoneRecording",
+    "read_building",
+    "read_folder",
+    "read_metadata",
+    "read_recording",
+]
+
+SOURCE_FORMATS = ("contract", "phyphox", "sensor-kinetics")
+
+_PHYPHOX_FIELDS = (
+    "time (s)",
+    "acceleration x (m/s^2)",
+    "acceleration y (m/s^2)",
+    "acceleration z (m/s^2)",
+)
+_PHYPHOX_ABSOLUTE = "absolute acceleration (m/s^2)"
+_SENSOR_KINETICS_FIELDS = ("time", "x_value", "y_value", "z_value")
+
+GRAVITY_CHECK_RANGE_M_S2 = (0.5 * STANDARD_GRAVITY_M_S2, 1.5 * STANDARD_GRAVITY_M_S2)
+"""Median |a| outside this range earns a warning: a phone at rest reads about g."""
+
+
+# --------------------------------------------------------------------------
+# Metadata and building
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PhoneMetadata:
+    """A phone's ``<stem>.json`` (CONTRACT §1), validated.
+
+    ``nominal_rate_hz`` is the rate the phone was asked for, Hz;
+    ``start_epoch_s`` (UNIX epoch seconds) is given only for app exports whose
+    time column counts seconds from the start. ``extra`` keeps fields the
+    contract does not know (they also earn a warning on the recording).
+    """
+
+    device_id: str
+    building_id: str
+    floor: int
+    model: str
+    nominal_rate_hz: float
+    surface: str | None = None
+    start_epoch_s: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(
+        cls,
+        doc: object,
+        where: str = "metadata",
+        *,
+        n_stories: int | None = None,
+        building_id: str | None = None,
+    ) -> PhoneMetadata:
+        """Build from a parsed JSON document; ValueError listing every problem.
+
+        ``n_stories`` and ``building_id`` (from the building, when known) add
+        the checks that the floor exists and the building matches.
+        """
+        metadata, _ = _metadata_from_dict(doc, where, n_stories=n_stories, building_id=building_id)
+        return metadata
+
+
+def _metadata_from_dict(
+    doc: object, where: str, *, n_stories: int | None, building_id: str | None
+) -> tuple[PhoneMetadata, list[str]]:
+    report = contract.validate_metadata(doc, where, n_stories=n_stories, building_id=building_id)
+    if not report.ok:
+        raise ValueError("; ".join(report.problems))
+    assert isinstance(doc, dict)  # validate_metadata rejects anything else
+    known = {
+        "device_id",
+        "building_id",
+        "floor",
+        "model",
+        "nominal_rate_hz",
+        "surface",
+        "start_epoch_s",
+    }
+    start = doc.get("start_epoch_s")
+    metadata = PhoneMetadata(
+        device_id=doc["device_id"],
+        building_id=doc["building_id"],
+        floor=int(doc["floor"]),
+        model=doc["model"],
+        nominal_rate_hz=float(doc["nominal_rate_hz"]),
+        surface=doc.get("surface"),
+        start_epoch_s=None if start is None else float(start),
+        extra={k: v for k, v in doc.items() if k not in known},
+    )
+    return metadata, list(report.warnings)
+
+
+def _read_json(path: Path) -> object:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{path.name}: cannot be read ({exc.strerror or exc})") from exc
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path.name}: not valid JSON ({exc})") from exc
+
+
+def read_metadata(
+    path: str | Path, *, n_stories: int | None = None, building_id: str | None = None
+) -> PhoneMetadata:
+    """Read and validate a phone's metadata JSON (CONTRACT §1); ValueError on problems."""
+    path = Path(path)
+    return PhoneMetadata.from_dict(
+        _read_json(path), path.name, n_stories=n_stories, building_id=building_id
+    )
+
+
+@dataclass(frozen=True)
+class Building:
+    """A ``building.json`` (CONTRACT §2), validated.
+
+    ``story_heights_m[k - 1]`` is the height of story k, which joins floor
+    k - 1 and floor k, in m. ``location`` is ``{"lat": ..., "lon": ...}`` in
+    degrees when given. ``extra`` keeps keys the contract does not name.
+    """
+
+    building_id: str
+    story_heights_m: tuple[float, ...]
+    structure_type: str
+    name: str | None = None
+    location: dict[str, float] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_stories(self) -> int:
+        """Number of stories N; the floors are 0..N."""
+        return len(self.story_heights_m)
+
+    @classmethod
+    def from_dict(cls, doc: object, where: str = contract.BUILDING_FILE) -> Building:
+        """Build from a parsed JSON document; ValueError listing every problem."""
+        report = contract.validate_building(doc, where)
+        if not report.ok:
+            raise ValueError("; ".join(report.problems))
+        assert isinstance(doc, dict)  # validate_building rejects anything else
+        known = {"building_id", "story_heights_m", "structure_type", "name", "location"}
+        location = doc.get("location")
+        return cls(
+            building_id=doc["building_id"],
+            story_heights_m=tuple(float(h) for h in doc["story_heights_m"]),
+            structure_type=doc["structure_type"],
+            name=doc.get("name"),
+            location=None if location is None else dict(location),
+            extra={k: v for k, v in doc.items() if k not in known},
+        )
+
+
+def read_building(path: str | Path) -> Building:
+    """Read and validate a ``building.json`` (CONTRACT §2); ValueError on problems."""
+    path = Path(path)
+    return Building.from_dict(_read_json(path), path.name)
+
+
+# --------------------------------------------------------------------------
+# Recordings
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PhoneRecording:
+    """One phone's recording as written, plus its metadata.
+
+    ``time_s`` (n,) are UNIX epoch seconds exactly as stamped (for app
+    exports, ``start_epoch_s`` plus the file's time), in file order: they may
+    repeat, step backwards or come in bursts (clean them with
+    :func:`pipeline.resample.clean_stamps`). ``acc_m_s2`` (n, 3) are the
+    phone-frame axes x, y, z in m/s^2, gravity included. Both arrays are
+    read-only. ``source_format`` is one of :data:`SOURCE_FORMATS`;
+    ``warnings`` are allowed-but-suspicious findings for the provenance.
+    """
+
+    metadata: PhoneMetadata
+    time_s: np.ndarray
+    acc_m_s2: np.ndarray
+    source_format: str
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def device_id(self) -> str:
+        return self.metadata.device_id
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.time_s.size)
+
+
+def _split_header(line: str) -> tuple[str, list[str]]:
+    """The delimiter of a header line and its fields (quotes and blanks stripped)."""
+    for delimiter in (";", "\t", ","):
+        if delimiter in line:
+            fields = [f.strip().strip('"').strip().lower() for f in line.split(delimiter)]
+            return delimiter, fields
+    return ",", [line.strip().strip('"').strip().lower()]
+
+
+def _detect_format(header: str, where: str) -> tuple[str, str, int]:
+    """(source_format, delimiter, number of columns) from a CSV header line."""
+    if header.strip() == contract.CSV_HEADER:
+        return "contract", ",", 4
+    delimiter, fields = _split_header(header)
+    if tuple(fields) == _PHYPHOX_FIELDS:
+        return "phyphox", delimiter, 4
+    if tuple(fields) == (*_PHYPHOX_FIELDS, _PHYPHOX_ABSOLUTE):
+        return "phyphox", delimiter, 5
+    if tuple(fields) == _SENSOR_KINETICS_FIELDS and delimiter in (",", ";"):
+        return "sensor-kinetics", delimiter, 4
+    raise ValueError(
+        f"{where}: header {header.strip()!r} is none of the known formats: contract "
+        f"{contract.CSV_HEADER!r}, a phyphox acceleration export, or a Sensor Kinetics "
+        "export 'time,X_value,Y_value,Z_value'"
+    )
+
+
+def _parse_rows(
+    rows: list[str], line_numbers: list[int], delimiter: str, n_columns: int, where: str
+) -> np.ndarray:
+    """Parse data rows into an (n, n_columns) float array; ValueError naming the bad line."""
+    try:
+        data = np.loadtxt(rows, delimiter=delimiter, ndmin=2, dtype=float, comments=None)
+    except ValueError:
+        data = None
+    if data is None or data.shape[1] != n_columns:
+        # Slow path, only to name the first bad line in the error.
+        for row, line_no in zip(rows, line_numbers, strict=True):
+            cells = row.split(delimiter)
+            if len(cells) != n_columns:
+                raise ValueError(
+                    f"{where}: line {line_no} has {len(cells)} columns, expected {n_columns} "
+                    f"({row.strip()!r})"
+                ) from None
+            try:
+                [float(c) for c in cells]
+            except ValueError:
+                raise ValueError(
+                    f"{where}: line {line_no} is not {n_columns} numbers ({row.strip()!r})"
+                ) from None
+        raise ValueError(f"{where}: rows could not be read as {n_columns} numbers")
+    return data
+
+
+def read_recording(
+    csv_path: str | Path,
+    json_path: str | Path | None = None,
+    *,
+    building: Building | None = None,
+) -> PhoneRecording:
+    """Read one phone's ``<stem>.csv`` and ``<stem>.json`` (CONTRACT §1).
+
+    ``json_path`` defaults to the CSV's path with a ``.json`` suffix. With a
+    ``building``, the metadata is also checked against it (floor exists,
+    same building_id). The format is told from the header (module
+    docstring). Raises ValueError, naming the file, when the metadata is
+    invalid, the header is unknown, a row is not the right number of numbers,
+    a value is NaN or infinite (naming the line), fewer than 2 samples are
+    present, an app export lacks ``start_epoch_s``, or contract stamps are not
+    epoch seconds.
+    """
+    csv_path = Path(csv_path)
+    json_path = csv_path.with_suffix(".json") if json_path is None else Path(json_path)
+    where = csv_path.name
+    metadata, warnings = _metadata_from_dict(
+        _read_json(json_path),
+        json_path.name,
+        n_stories=None if building is None else building.n_stories,
+        building_id=None if building is None else building.building_id,
+    )
+    try:
+        text = csv_path.read_text(encoding="utf-8-sig")  # -sig: drop a spreadsheet's BOM
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{where}: cannot be read as UTF-8 text ({exc})") from exc
+    lines = text.splitlines()
+    if not lines:
+        raise ValueError(f"{where}: the file is empty")
+    source_format, delimiter, n_columns = _detect_format(lines[0], where)
+
+    line_numbers = [i for i, line in enumerate(lines[1:], start=2) if line.strip()]
+    rows = [lines[i - 1] for i in line_numbers]
+    if delimiter != ",":
+        # Non-comma exports write decimal commas (locale variants); a comma
+        # cannot be anything else there.
+        rows = [row.replace(",", ".") for row in rows]
+    if len(rows) < 2:
+        raise ValueError(f"{where}: {len(rows)} sample(s) after the header; at least 2 needed")
+    data = _parse_rows(rows, line_numbers, delimiter, n_columns, where)[:, :4]
+
+    finite = np.isfinite(data).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise ValueError(
+            f"{where}: line {line_numbers[bad]} holds a non-finite value "
+            f"({rows[bad].strip()!r}); {int(np.count_nonzero(~finite))} such row(s) in all"
+        )
+
+    time_s = data[:, 0].copy()
+    if source_format == "contract":
+        if metadata.start_epoch_s is not None:
+            warnings.append(
+                f"{where}: contract file with start_epoch_s in its metadata; the stamps are "
+                "taken as epoch seconds and start_epoch_s is ignored"
+            )
+        if time_s[0] < contract.EARLIEST_EPOCH_S:
+            raise ValueError(
+                f"{where}: time_s {time_s[0]} is not UNIX epoch seconds (a contract file "
+                "stamps epoch time; relative times need an app export with start_epoch_s)"
+            )
+    else:
+        if metadata.start_epoch_s is None:
+            raise ValueError(
+                f"{where}: a {source_format} export counts time from the start, so "
+                f"{json_path.name} must give start_epoch_s (UNIX epoch seconds of time 0)"
+            )
+        if abs(time_s[0]) >= contract.EARLIEST_EPOCH_S:
+            raise ValueError(
+                f"{where}: time {time_s[0]} already looks like epoch seconds, but a "
+                f"{source_format} export counts seconds from the start"
+            )
+        time_s = metadata.start_epoch_s + time_s
+
+    acc = np.ascontiguousarray(data[:, 1:4])
+    median_g = float(np.median(np.linalg.norm(acc, axis=1)))
+    low, high = GRAVITY_CHECK_RANGE_M_S2
+    if not low <= median_g <= high:
+        hint = " (it looks like g units)" if 0.5 <= median_g <= 1.5 else ""
+        warnings.append(
+            f"{where}: median |a| is {median_g:.3g} m/s^2, far from g = "
+            f"{STANDARD_GRAVITY_M_S2} m/s^2{hint}; values must be m/s^2 with gravity included"
+        )
+    time_s.setflags(write=False)
+    acc.setflags(write=False)
+    return PhoneRecording(
+        metadata=metadata,
+        time_s=time_s,
+        acc_m_s2=acc,
+        source_format=source_format,
+        warnings=tuple(warnings),
+    )
+
+
+# --------------------------------------------------------------------------
+# A building's folder
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FolderReading:
+    """Everything read from one building's folder.
+
+    ``recordings`` are the phones that read cleanly, sorted by stem;
+    ``failures`` are ``(stem, reason)`` for those that did not.
+    """
+
+    building: Building
+    recordings: tuple[PhoneRecording, ...]
+    failures: tuple[tuple[str, str], ...]
+
+
+def read_folder(folder: str | Path) -> FolderReading:
+    """Read ``building.json`` and every ``<stem>.csv`` + ``<stem>.json`` pair in ``folder``.
+
+    Subfolders (a simulator's ``truth/``) are ignored. A missing or invalid
+    ``building.json`` (or a folder that is not one) is a ValueError; a phone
+    that fails to read, a CSV or JSON without its partner, and a repeated
+    device_id become failure entries and the other phones are still read.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: not a folder")
+    building_path = folder / contract.BUILDING_FILE
+    if not building_path.is_file():
+        raise ValueError(f"{folder}: {contract.BUILDING_FILE} is missing")
+    building = read_building(building_path)
+
+    building_stem = Path(contract.BUILDING_FILE).stem
+    csv_stems = {p.stem for p in folder.glob("*.csv") if p.is_file()}
+    json_stems = {p.stem for p in folder.glob("*.json") if p.is_file()} - {building_stem}
+    failures: list[tuple[str, str]] = []
+    for stem in sorted(json_stems - csv_stems):
+        failures.append((stem, f"{stem}.json has no {stem}.csv beside it"))
+    for stem in sorted(csv_stems - json_stems):
+        failures.append((stem, f"{stem}.csv has no {stem}.json beside it"))
+
+    recordings: list[PhoneRecording] = []
+    seen: dict[str, str] = {}
+    for stem in sorted(csv_stems & json_stems):
+        try:
+            recording = read_recording(
+                folder / f"{stem}.csv", folder / f"{stem}.json", building=building
+            )
+        except ValueError as exc:
+            failures.append((stem, str(exc)))
+            continue
+        device_id = recording.device_id
+        if device_id in seen:
+            failures.append((stem, f"device_id {device_id!r} is also used by {seen[device_id]}"))
+            continue
+        seen[device_id] = stem
+        recordings.append(recording)
+    return FolderReading(
+        building=building,
+        recordings=tuple(recordings),
+        failures=tuple(sorted(failures)),
+    )
