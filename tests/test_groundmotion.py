@@ -150,3 +150,9 @@ def test_spectral_acceleration_closed_forms():
     assert gm.spectral_acceleration(motion.values, fs, 0.005)[()] == pytest.approx(
         motion.peak, rel=0.02
     )
+
+
+def test_stochastic_motion_has_little_energy_above_the_high_cut():
+    motion = gm.stochastic_ground_motion(seed=5, fs=1000.0, duration_s=30.0)
+    f, psd = signal.welch(motion.values, fs=motion.fs, nperseg=4096)
+    assert psd[f > 40].sum() < 0.01 * psd.sum()

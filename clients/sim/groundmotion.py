@@ -229,12 +229,16 @@ def stochastic_ground_motion(
     spectrum: CloughPenzien | None = None,
     eps: float = 0.2,
     eta: float = 0.05,
+    high_cut_hz: float = 25.0,
 ) -> GroundMotion:
     """A synthetic horizontal acceleration record, baseline-corrected.
 
     Gaussian white noise is passed through the Clough-Penzien filter (the
-    Kanai-Tajimi soil filter in series with a second-order high-pass),
-    multiplied by a Saragoni-Hart envelope (a uniformly modulated process),
+    Kanai-Tajimi soil filter in series with a second-order high-pass) and a
+    zero-phase 4th-order Butterworth high-cut at ``high_cut_hz`` (the
+    Kanai-Tajimi spectrum decays only as 1/f^2, while recorded motions lose
+    their energy above 20-30 Hz to attenuation; PEER processing cuts there
+    too), multiplied by a Saragoni-Hart envelope (a uniformly modulated process),
     then baseline-corrected so that the velocity and displacement at the end
     are zero, and finally scaled to ``pga_m_s2``. The baseline correction
     subtracts ``e(t) (c0 + c1 t)`` from the acceleration, with c0, c1 solved
@@ -251,6 +255,9 @@ def stochastic_ground_motion(
     t = np.arange(n) / fs
     noise = rng.standard_normal(n)
     filtered = _clough_penzien_filter(noise, fs, spectrum)
+    if high_cut_hz < 0.5 * fs:
+        sos = signal.butter(4, high_cut_hz, fs=fs, output="sos")
+        filtered = signal.sosfiltfilt(sos, filtered)
     envelope = saragoni_hart_envelope(t, duration_s, eps=eps, eta=eta)
     acc = _baseline_correct(filtered * envelope, envelope, fs)
     acc *= pga_m_s2 / np.max(np.abs(acc))
