@@ -1,0 +1,166 @@
+"""The ``quaketag`` command line: one entry point, one sub-command per job.
+
+Sub-commands import their modules lazily so that, for example, the service
+starts without the simulator's optional OpenSees dependency installed.
+Bad input ends with exit status 2 and one line on stderr naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+
+
+class CliError(Exception):
+    """A problem with the user's input, reported without a traceback."""
+
+
+def _load_motion(spec: str, scale: float):
+    """``--ground-motion``: a file path, or ``stochastic[:key=value,...]``."""
+    from clients.sim import groundmotion
+    from pipeline.units import G_TO_M_S2
+
+    if spec.startswith("stochastic"):
+        options = {"seed": "0", "pga_g": "0.3", "duration_s": "30"}
+        tail = spec.partition(":")[2]
+        for item in filter(None, tail.split(",")):
+            key, sep, value = item.partition("=")
+            if not sep or key not in options:
+                raise CliError(
+                    f"--ground-motion {spec!r}: options are {sorted(options)} as key=value"
+                )
+            options[key] = value
+        try:
+            motion = groundmotion.stochastic_ground_motion(
+                duration_s=float(options["duration_s"]),
+                pga_m_s2=float(options["pga_g"]) * G_TO_M_S2,
+                seed=int(options["seed"]),
+            )
+        except ValueError as exc:
+            raise CliError(f"--ground-motion {spec!r}: {exc}") from exc
+    else:
+        motion = groundmotion.read_ground_motion(spec)
+    if scale <= 0:
+        raise CliError(f"--scale must be positive, got {scale}")
+    return motion.scaled(scale)
+
+
+def _read_json(path: str, what: str) -> dict:
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"cannot read {what} {path}: {exc.strerror}") from exc
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{what} {path} is not valid JSON: {exc}") from exc
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from clients.sim import scenario
+    from pipeline.contract import validate_folder
+
+    motion = _load_motion(args.ground_motion, args.scale)
+    building = _read_json(args.building, "building file")
+    n_stories = len(building.get("story_heights_m", []))
+    if args.phones:
+        phones = scenario.parse_phones(args.phones)
+    else:
+        phones = scenario.default_phones(
+            n_stories, args.phones_per_floor, skip_floors=tuple(args.skip_floor)
+        )
+    result = scenario.simulate_scenario(motion, building, phones, seed=args.seed)
+    out = scenario.write_scenario(result, args.out)
+    report = validate_folder(out)
+    if not report.ok:
+        raise CliError(
+            "simulator wrote a folder that breaks the contract: " + "; ".join(report.problems)
+        )
+    if not args.quiet:
+        print(scenario.truth_table(result.truth))
+        print(f"\nwrote {len(result.phones)} recordings to {out}")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from pipeline.contract import validate_folder
+
+    report = validate_folder(args.folder)
+    for warning in report.warnings:
+        print(f"warning: {warning}")
+    for problem in report.problems:
+        print(f"problem: {problem}")
+    print(f"{args.folder}: {'valid' if report.ok else 'INVALID'} contract v1 folder")
+    return 0 if report.ok else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Simulate the demo building and print its truth (the end-to-end demo grows here)."""
+    sim_args = argparse.Namespace(
+        ground_motion="stochastic:seed=7,pga_g=0.35,duration_s=25",
+        scale=1.0,
+        building=str(resources.files("clients.sim") / "buildings" / "demo-4story.json"),
+        phones=None,
+        phones_per_floor=3,
+        skip_floor=[],
+        seed=7,
+        out=args.out,
+        quiet=False,
+    )
+    return cmd_simulate(sim_args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="quaketag", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="simulate phones in a building; write a contract folder")
+    sim.add_argument(
+        "--ground-motion",
+        required=True,
+        help="PEER .AT2 or two-column (time s, accel g) file, or "
+        "'stochastic[:seed=K,pga_g=G,duration_s=T]'",
+    )
+    sim.add_argument("--scale", type=float, default=1.0, help="factor on the ground motion")
+    sim.add_argument("--building", required=True, help="building.json (CONTRACT §2)")
+    sim.add_argument("--phones-per-floor", type=int, default=3)
+    sim.add_argument(
+        "--phones",
+        help="JSON list (or file) of {floor, model, surface, furniture}; "
+        "overrides --phones-per-floor",
+    )
+    sim.add_argument(
+        "--skip-floor",
+        type=int,
+        action="append",
+        default=[],
+        help="leave this floor without phones (repeatable)",
+    )
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--out", required=True, help="output folder")
+    sim.add_argument("--quiet", action="store_true", help="do not print the truth table")
+    sim.set_defaults(func=cmd_simulate)
+
+    val = sub.add_parser("validate", help="check a folder against the data contract v1")
+    val.add_argument("folder")
+    val.set_defaults(func=cmd_validate)
+
+    demo = sub.add_parser("demo", help="the main job end to end on the embedded default")
+    demo.add_argument("--out", default="demo-out")
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CliError, ValueError) as exc:
+        print(f"quaketag {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
