@@ -1193,8 +1193,11 @@ def _subspace_delays(
 
     def basis(f: int) -> np.ndarray:
         others = np.array([moved(g, m[g]) for g in range(n_fl) if g != f])
-        _, _, vt = np.linalg.svd(others, full_matrices=False)
-        return vt[:rank]
+        # right singular vectors via the small Gram matrix (floors x floors):
+        # the same subspace as an SVD of the long matrix, at a fraction of the cost
+        eigval, eigvec = np.linalg.eigh(others @ others.T)
+        top = np.argsort(eigval)[::-1][:rank]
+        return (eigvec[:, top].T @ others) / np.sqrt(np.maximum(eigval[top], 1e-300))[:, None]
 
     def explained(z: np.ndarray, f: int, lags: np.ndarray) -> np.ndarray:
         out = np.empty((lags.size, n_segments if n_segments >= 2 else 1, 2))

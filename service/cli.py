@@ -96,6 +96,53 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def cmd_assess(args: argparse.Namespace) -> int:
+    from pipeline.chain import assess_folder
+
+    overrides = _read_json(args.config, "config file") if args.config else None
+    result = assess_folder(args.folder, overrides)
+    _write_atomic(Path(args.out), json.dumps(result, indent=2) + "\n")
+    if not args.quiet:
+        print(_result_line(result))
+    return 0
+
+
+def _result_line(result: dict) -> str:
+    parts = []
+    for story in result["stories"]:
+        value = story["peak_idr"]
+        parts.append(f"{story['story']}: {'unknown' if value is None else f'{value:.4f}'}")
+    return f"{result['building_id']}: {result['tag']} (story peak IDR {', '.join(parts)})"
+
+
+def cmd_slip(args: argparse.Namespace) -> int:
+    from pipeline.chain import slip_mask_rows
+    from pipeline.io import read_recording
+
+    recording = read_recording(args.recording)
+    mask = slip_mask_rows(recording, method=args.method)
+    rows = [f"{t!r},{int(m)}" for t, m in zip(recording.time_s.tolist(), mask, strict=True)]
+    _write_atomic(Path(args.out), "time_s,sliding\n" + "\n".join(rows) + "\n")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from pipeline.calibration import POSITIONS, read_six_positions, six_position_calibration
+
+    recordings = read_six_positions(dict(zip(POSITIONS, args.recordings, strict=True)))
+    calibration = six_position_calibration(recordings)
+    _write_atomic(Path(args.out), json.dumps(calibration.to_dict(), indent=2) + "\n")
+    print(f"scale and bias written to {args.out}")
+    return 0
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file and rename, so a failure never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Simulate the demo building and print its truth (the end-to-end demo grows here)."""
     sim_args = argparse.Namespace(
@@ -146,6 +193,30 @@ def build_parser() -> argparse.ArgumentParser:
     val = sub.add_parser("validate", help="check a folder against the data contract v1")
     val.add_argument("folder")
     val.set_defaults(func=cmd_validate)
+
+    ass = sub.add_parser("assess", help="story drifts and a tag for a contract folder")
+    ass.add_argument("folder")
+    ass.add_argument("--out", required=True, help="result JSON (CONTRACT §3 plus provenance)")
+    ass.add_argument("--config", help="JSON of chain parameter overrides, by step name")
+    ass.add_argument("--quiet", action="store_true")
+    ass.set_defaults(func=cmd_assess)
+
+    slp = sub.add_parser("slip", help="per-row slip mask of one recording (CONTRACT §6)")
+    slp.add_argument("recording", help="<stem>.csv with <stem>.json beside it")
+    slp.add_argument("--out", required=True, help="mask CSV: time_s,sliding")
+    slp.add_argument("--method", default="kcof", help="slip detector (kcof, threshold, edges)")
+    slp.set_defaults(func=cmd_slip)
+
+    cal = sub.add_parser("calibrate", help="six-position calibration (seed §3.3.1)")
+    cal.add_argument(
+        "recordings",
+        nargs=6,
+        metavar="RECORDING",
+        help="six still recordings in the order x_up x_down y_up y_down z_up z_down "
+        "(axis pointing up: it reads +g)",
+    )
+    cal.add_argument("--out", required=True, help="calibration JSON")
+    cal.set_defaults(func=cmd_calibrate)
 
     demo = sub.add_parser("demo", help="the main job end to end on the embedded default")
     demo.add_argument("--out", default="demo-out")

@@ -1,0 +1,675 @@
+"""The assessment chain: a building's phone recordings in, story drifts and a tag out.
+
+The six steps of seed Ch. 5 (Fig. 5-1), made robust for real phones in real
+buildings, run in this order on every building:
+
+``stamps``    clean each phone's stamps and resample it on its own clock
+              (gaps longer than two of its periods stay missing);
+``denoise``   MODWPT shrinkage of x and y with the phone's pre-event noise (step 1);
+``slip``      per-phone slip mask (step 3; needs no common clock, so it runs
+              before the synchronisation, which then ignores sliding samples);
+``sync``      clock offset of every phone to one building time base (step 2);
+``consensus`` drop samples where a phone disagrees with its floor mates
+              (:mod:`pipeline.consensus`: slips the detector missed);
+``fuse``      Kalman fusion of the sticking phones of each floor (step 4);
+``bridge``    the floor's motion through intervals where all its phones slide
+              (:mod:`pipeline.bridge`);
+``integrate`` shaking window, ZUPT double integration (step 5);
+``drift``     coverage, spline over height for floors without usable data,
+              story drift, a bootstrap 90 % band (step 6);
+``tag``       placard from the limits table, ``unknown`` when the data cannot
+              support a definite tag.
+
+The chain is data: :data:`DEFAULT_CONFIG` is a versioned mapping of step
+name to parameters, overrides are merged into it, and the effective config
+travels with the result. Every step records what it did in the result's
+``provenance``. One bad phone never stops a building: it is rejected with a
+reason and the chain goes on.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+
+from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, slip, sync
+from pipeline.denoise import denoise_modwpt
+from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, tag_for_drift
+from pipeline.times import iso_utc
+
+CONFIG_VERSION = 1
+
+DEFAULT_CONFIG: dict = {
+    "version": CONFIG_VERSION,
+    "stamps": {"grid_fs_hz": 200.0, "max_gap_periods": 2.0},
+    "pre_event": {"start_s": 0.5, "end_s": 9.5},
+    "denoise": {"method": "modwpt", "wavelet": "db4", "level": 4},
+    "slip": {"method": "kcof", "fusion_dilation_s": 0.015},
+    "sync": {"max_offset_s": 2.0, "floor_band_top_hz": 1.5},
+    "consensus": {
+        "k_sigma": consensus.K_SIGMA,
+        "relative": consensus.RELATIVE,
+        "floor_m_s2": consensus.FLOOR_M_S2,
+        "dilation_s": consensus.DILATION_S,
+    },
+    "fuse": {"process_noise_m2_s4": fusion.DEFAULT_PROCESS_NOISE_M2_S4},
+    "bridge": {"max_bridge_s": bridge.MAX_BRIDGE_S},
+    "integrate": {"highpass": "snr"},
+    "drift": {
+        "min_observed_fraction": 0.5,
+        "max_unbridged_s": 0.1,
+        "min_usable_fraction": 0.1,
+        "band_level": 0.9,
+        "band_replicates": 40,
+        "band_seed": 0,
+    },
+    "tag": {"limits": DEFAULT_DRIFT_LIMITS},
+}
+"""Defaults of every step (version 1). ``merge_config`` applies overrides."""
+
+
+def merge_config(overrides: dict | None = None) -> dict:
+    """The default config with ``overrides`` merged in (one level deep per step)."""
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    for step, params in (overrides or {}).items():
+        if step not in cfg:
+            raise ValueError(f"unknown chain step {step!r}; steps are {sorted(cfg)}")
+        if isinstance(cfg[step], dict) and isinstance(params, dict):
+            unknown = set(params) - set(cfg[step]) - ({"limits"} if step == "tag" else set())
+            if unknown:
+                raise ValueError(f"unknown parameters {sorted(unknown)} for step {step!r}")
+            cfg[step].update(params)
+        else:
+            cfg[step] = params
+    return cfg
+
+
+@dataclass
+class _Phone:
+    """One phone as it moves through the chain."""
+
+    rec: io.PhoneRecording
+    floor: int
+    stamp_notes: tuple[str, ...] = ()
+    cleaned_t: np.ndarray | None = None  # cleaned stamps, s relative to the building epoch
+    cleaned_acc: np.ndarray | None = None
+    own: resample.UniformRecord | None = None
+    pre_mean: np.ndarray | None = None  # (3,) pre-event mean, m/s^2
+    noise_sigma: np.ndarray | None = None  # (3,) pre-event sigma, m/s^2
+    slip: slip.SlipResult | None = None
+    offset_s: float = 0.0
+    offset_sd_s: float = 0.0
+    clock_trusted: bool = True
+    x: np.ndarray | None = None  # denoised x on the building grid, pre-event mean removed
+    valid: np.ndarray | None = None
+    sliding: np.ndarray | None = None
+    noise_var_x: float = math.nan
+    reject_reason: str | None = None
+    info: dict = field(default_factory=dict)
+
+
+def assess_folder(folder: str | Path, config: dict | None = None) -> dict:
+    """Read a contract folder and assess it (see :func:`assess`)."""
+    return assess(io.read_folder(folder), config)
+
+
+def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
+    """The assessment of one building (CONTRACT §3 plus ``provenance``)."""
+    cfg = merge_config(config)
+    building = reading.building
+    heights = np.asarray(building.story_heights_m, dtype=float)
+    n_floors = heights.size + 1
+    fs = float(cfg["stamps"]["grid_fs_hz"])
+    rejected: list[tuple[int | None, str, str]] = [
+        (None, stem, f"unreadable: {reason}") for stem, reason in reading.failures
+    ]
+    phones = [_Phone(rec=r, floor=r.metadata.floor) for r in reading.recordings]
+    if not phones:
+        return _unknown_result(building, cfg, rejected, "no readable recordings")
+    epoch0 = math.floor(min(float(np.min(p.rec.time_s)) for p in phones))
+
+    for p in phones:
+        _stamps_and_noise(p, epoch0, fs, cfg)
+    live = [p for p in phones if p.reject_reason is None]
+    for p in live:
+        _denoise_and_slip(p, fs, cfg)
+    live = [p for p in live if p.reject_reason is None]
+    if not live:
+        return _unknown_result(building, cfg, _rejections(phones, rejected), "no usable phones")
+
+    _synchronise(live, fs, cfg)
+    grid_t0, n_grid = _building_grid(live, fs)
+    for p in live:
+        _to_building_grid(p, grid_t0, n_grid, fs, cfg)
+
+    acc = np.column_stack([p.x for p in live])
+    usable = np.column_stack([p.valid & ~p.sliding for p in live])
+    floors = np.array([p.floor for p in live])
+    noise_var = np.array([p.noise_var_x for p in live])
+    _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg)
+    fused = fusion.fuse_floors(
+        acc,
+        usable,
+        floors,
+        noise_var,
+        n_floors,
+        process_noise_m2_s4=cfg["fuse"]["process_noise_m2_s4"],
+    )
+
+    floor_acc, bridge_reports = _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg)
+    has_data = np.array([np.any(floors == f) for f in range(n_floors)])
+    noise_sigma = float(np.sqrt(np.median(noise_var)))
+    try:
+        window = integrate.shaking_window(
+            np.where(fused.observed[:, has_data], floor_acc[:, has_data], 0.0),
+            fs,
+            noise_sigma_m_s2=noise_sigma,
+        )
+    except ValueError:
+        return _unknown_result(building, cfg, _rejections(phones, rejected), "no shaking found")
+
+    usable_w = usable[window.start : window.end]
+    for i, p in enumerate(live):
+        frac = float(usable_w[:, i].mean())
+        p.info["usable_fraction_in_window"] = round(frac, 4)
+        if frac < cfg["drift"]["min_usable_fraction"]:
+            p.reject_reason = (
+                "sliding"
+                if p.sliding[window.start : window.end].mean() > 0.5
+                else "no usable data during the shaking"
+            )
+
+    floor_info, measured = _floor_coverage(fused, bridge_reports, has_data, window, fs, cfg)
+    disp, corner = _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg)
+    filled = drift.fill_missing_floors(disp, measured, heights)
+    idr = drift.story_drift_ratios(filled.disp_m, heights)
+    peak = drift.peak_abs(idr)
+    band = _bootstrap_band(
+        live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
+    )
+    stories = _stories(peak, band, drift.story_sources(filled.floor_source))
+    tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
+
+    t_start = epoch0 + grid_t0 + window.start / fs
+    t_end = epoch0 + grid_t0 + window.end / fs
+    floors_out = []
+    for f in range(n_floors):
+        used = [p.rec.device_id for p in live if p.floor == f and p.reject_reason is None]
+        rej = [
+            {"device_id": d, "reason": r} for fl, d, r in _rejections(phones, rejected) if fl == f
+        ]
+        pk = drift.peak_abs(filled.disp_m[:, f])
+        floors_out.append(
+            {
+                "floor": f,
+                "devices_used": used,
+                "devices_rejected": rej,
+                "peak_displacement_m": None if np.isnan(pk) else round(float(pk), 5),
+            }
+        )
+    return {
+        "building_id": building.building_id,
+        "event": {"start": iso_utc(t_start), "end": iso_utc(t_end)},
+        "tag": tag,
+        "max_peak_idr": max_peak,
+        "stories": stories,
+        "floors": floors_out,
+        "provenance": {
+            "config": cfg,
+            "tag_reason": tag_reason,
+            "window": {
+                "start": iso_utc(t_start),
+                "end": iso_utc(t_end),
+                "duration_s": round(window.duration_s, 3),
+            },
+            "highpass_corner_hz": None if corner is None else round(corner, 4),
+            "phones": [_phone_provenance(p) for p in phones],
+            "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
+            "floors": floor_info,
+        },
+    }
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def _stamps_and_noise(p: _Phone, epoch0: float, fs: float, cfg: dict) -> None:
+    """Clean stamps, resample on the phone's own clock, measure pre-event noise."""
+    meta = p.rec.metadata
+    try:
+        clean = resample.clean_stamps(p.rec.time_s, meta.nominal_rate_hz)
+        t = clean.time_s - epoch0
+        acc = np.asarray(p.rec.acc_m_s2)[clean.kept]
+        # gaps are judged in the phone's own periods, whatever the grid rate
+        gap = cfg["stamps"]["max_gap_periods"] * max(1.0, fs / meta.nominal_rate_hz)
+        t0 = math.ceil(t[0] * fs) / fs
+        own = resample.resample_uniform(t, acc, fs, t0_s=t0, max_gap_periods=gap)
+    except ValueError as exc:
+        p.reject_reason = f"bad timestamps: {exc}"
+        return
+    p.stamp_notes = clean.notes
+    p.cleaned_t, p.cleaned_acc, p.own = t, acc, own
+    pre = _pre_event_slice(own, cfg)
+    window = own.acc_m_s2[pre]
+    if window.shape[0] < 2 or np.mean(own.valid[pre]) < 0.8:
+        p.reject_reason = "no pre-event stillness to measure noise"
+        return
+    p.pre_mean = np.nanmean(window, axis=0)
+    p.noise_sigma = np.nanstd(window, axis=0)
+    if not np.all(p.noise_sigma > 0):
+        p.reject_reason = "pre-event record is constant (sensor stuck)"
+    p.info["noise_rms_m_s2"] = [round(float(s), 5) for s in p.noise_sigma]
+
+
+def _pre_event_slice(own: resample.UniformRecord, cfg: dict) -> slice:
+    fs = own.fs
+    return slice(round(cfg["pre_event"]["start_s"] * fs), round(cfg["pre_event"]["end_s"] * fs))
+
+
+def _denoise_and_slip(p: _Phone, fs: float, cfg: dict) -> None:
+    """Step 1 on x and y, then step 3 on the phone's own clock."""
+    params = cfg["denoise"]
+    if params["method"] != "modwpt":
+        raise ValueError(f"denoise method {params['method']!r} is not available in the chain")
+    acc = np.array(p.own.acc_m_s2)
+    for axis in (0, 1):
+        acc[:, axis] = denoise_modwpt(
+            acc[:, axis],
+            fs,
+            wavelet=params["wavelet"],
+            level=params["level"],
+            noise_sigma_m_s2=float(p.noise_sigma[axis]),
+        )
+    pre = _pre_event_slice(p.own, cfg)
+    try:
+        p.slip = slip.detect_slip(
+            acc, fs, method=cfg["slip"]["method"], pre_event=pre, denoise=_identity
+        )
+    except ValueError as exc:
+        p.reject_reason = f"slip detection failed: {exc}"
+        return
+    p.info["denoised_own"] = acc  # kept for the building-grid step, dropped from provenance
+
+
+def _identity(x: np.ndarray, fs: float) -> np.ndarray:  # the record is denoised already
+    return x
+
+
+def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
+    """Step 2: every phone's clock offset against the building time base."""
+    records, weights, starts = [], [], []
+    for p in phones:
+        x = p.info["denoised_own"][:, 0] - p.pre_mean[0]
+        records.append(np.where(p.own.valid, x, np.nan))
+        dilated = binary_dilation(p.slip.mask, iterations=max(1, round(0.05 * fs)))
+        weights.append((~dilated).astype(float))
+        starts.append(p.own.t0_s)
+    floors = [p.floor for p in phones]
+    top = cfg["sync"]["floor_band_top_hz"]
+    try:
+        offsets = sync.estimate_clock_offsets(
+            records,
+            floors,
+            fs,
+            weights=weights,
+            start_s=starts,
+            max_offset_s=cfg["sync"]["max_offset_s"],
+            floor_band_hz=(0.1, top),
+            coarse_band_hz=(0.1, min(0.5, top / 2)),
+        )
+    except ValueError as exc:
+        for p in phones:
+            p.info["sync"] = f"clock offsets not estimated ({exc}); phone clocks used as they are"
+        return
+    for i, p in enumerate(phones):
+        p.offset_s = float(offsets.offset_s[i])
+        p.offset_sd_s = float(offsets.sd_s[i])
+        p.clock_trusted = bool(offsets.clock_trusted[i])
+
+
+def _building_grid(phones: list[_Phone], fs: float) -> tuple[float, int]:
+    """Grid start (s after the epoch) and length covering every phone on building time."""
+    starts = [p.own.t0_s - p.offset_s for p in phones]
+    ends = [p.own.time_s[-1] - p.offset_s for p in phones]
+    t0 = math.floor(min(starts) * fs) / fs
+    return t0, math.floor((max(ends) - t0) * fs) + 1
+
+
+def _to_building_grid(p: _Phone, t0: float, n: int, fs: float, cfg: dict) -> None:
+    """Move the phone's denoised x and slip mask onto the building grid."""
+    own_t = p.own.time_s
+    target = t0 + np.arange(n) / fs + p.offset_s  # building grid in the phone's clock
+    x = p.info.pop("denoised_own")[:, 0] - p.pre_mean[0]
+    inside = (target >= own_t[0]) & (target <= own_t[-1])
+    pos = np.clip((target - own_t[0]) * fs, 0, own_t.size - 1)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, own_t.size - 1)
+    frac = pos - lo
+    valid = inside & p.own.valid[lo] & p.own.valid[hi]
+    p.x = np.where(valid, (1 - frac) * np.nan_to_num(x[lo]) + frac * np.nan_to_num(x[hi]), np.nan)
+    p.valid = valid
+    dilation = max(0, round(cfg["slip"]["fusion_dilation_s"] * fs))
+    mask = p.slip.mask if dilation == 0 else binary_dilation(p.slip.mask, iterations=dilation)
+    p.sliding = mask[np.rint(pos).astype(int)] & inside
+    pre = _pre_event_slice(p.own, cfg)
+    p.noise_var_x = float(np.nanvar(x[pre]))
+
+
+def _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg) -> None:
+    """Drop samples where a phone disagrees with its floor mates (in place on ``usable``)."""
+    params = consensus.ConsensusParams(**cfg["consensus"])
+    for f in np.unique(floors):
+        on = np.flatnonzero(floors == f)
+        bad = consensus.disagreeing(acc[:, on], usable[:, on], np.sqrt(noise_var[on]), fs, params)
+        usable[:, on] &= ~bad
+        for j, i in enumerate(on):
+            live[i].info["consensus_rejected_fraction"] = round(float(bad[:, j].mean()), 4)
+
+
+def _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg):
+    out = np.array(fused.acc_m_s2)
+    reports = {}
+    for f in range(n_floors):
+        on = floors == f
+        if not on.any():
+            continue
+        out[:, f], reports[f] = bridge.bridge_floor(
+            fused.acc_m_s2[:, f],
+            fused.observed[:, f],
+            acc[:, on],
+            usable[:, on],
+            fs,
+            max_bridge_s=cfg["bridge"]["max_bridge_s"],
+        )
+    return out, reports
+
+
+def _floor_coverage(fused, reports, has_data, window, fs, cfg):
+    """Per floor: is it measured well enough to integrate? (and why not)."""
+    info, measured = [], np.zeros(has_data.size, dtype=bool)
+    w = slice(window.start, window.end)
+    for f in range(has_data.size):
+        entry = {"floor": f}
+        if not has_data[f]:
+            entry["status"] = "no phones"
+        else:
+            observed = float(fused.observed[w, f].mean())
+            rep = reports[f]
+            unbridged = _unbridged_in_window(fused.observed[:, f], window, fs, cfg)
+            entry.update(
+                {
+                    "observed_fraction": round(observed, 4),
+                    **rep.as_dict(),
+                    "unbridged_s_in_window": round(unbridged, 3),
+                }
+            )
+            ok = (
+                observed >= cfg["drift"]["min_observed_fraction"]
+                and unbridged <= cfg["drift"]["max_unbridged_s"]
+            )
+            measured[f] = ok
+            entry["status"] = (
+                "measured"
+                if ok
+                else (
+                    "too few sticking samples"
+                    if observed < cfg["drift"]["min_observed_fraction"]
+                    else "gaps too long to bridge"
+                )
+            )
+        info.append(entry)
+    return info, measured
+
+
+def _unbridged_in_window(observed: np.ndarray, window, fs: float, cfg: dict) -> float:
+    max_run = round(cfg["bridge"]["max_bridge_s"] * fs)
+    total = 0
+    for start, end in bridge.runs_of(~observed[window.start : window.end]):
+        if end - start > max_run or start == 0 or end == window.end - window.start:
+            total += end - start
+    return total / fs
+
+
+def _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg):
+    """Step 5 on every measured floor: the building's high-pass, ZUPT integration."""
+    disp = np.full((window.end - window.start, floor_acc.shape[1]), np.nan)
+    cols = np.flatnonzero(measured)
+    corner = None
+    if cols.size:
+        corner = _highpass_corner(floor_acc[:, cols], window, fs, cfg)
+        result = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner)
+        disp[:, cols] = result.disp_m
+        for c, v in zip(cols, np.atleast_1d(result.terminal_velocity_m_s), strict=True):
+            floor_info[c]["zupt_terminal_velocity_m_s"] = round(float(v), 5)
+    return disp, corner
+
+
+def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
+    """The building's high-pass corner (Hz) per the config: "snr", a number, or None.
+
+    With "snr" the corner comes from the story DRIFT accelerations
+    a_k - a_(k-1) of adjacent measured floors: the ground motion's long
+    periods, common to all floors, cancel there, and what is left is the
+    structure's response and the floors' independent noise, whose density is
+    measured in the pre-event stillness. The corner is capped at a quarter of
+    the dominant drift frequency so the first mode is never filtered.
+    """
+    setting = cfg["integrate"]["highpass"]
+    if setting is None:
+        return None
+    if setting != "snr":
+        return float(setting)
+    if floor_acc.shape[1] < 2:
+        return integrate.CORNER_BOUNDS_HZ[0]
+    drift_acc = np.diff(floor_acc, axis=1)
+    pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
+    psd = integrate.low_band_noise_psd(drift_acc[pre], fs)
+    corner = integrate.snr_corner_hz(drift_acc, fs, window, psd)
+    dominant = integrate.dominant_frequency_hz(drift_acc[window.start : window.end], fs)
+    return float(min(corner, 0.25 * dominant))
+
+
+def _bootstrap_band(
+    live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
+):
+    """Per-story (low, high) of the peak drift over phone resamples and clock jitter.
+
+    Each replicate draws every measured floor's phones with replacement,
+    jitters every phone's clock by its offset sd, fuses by the inverse-variance
+    mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
+    cheap enough to repeat), bridges and integrates as the estimate does. The
+    band is the replicate quantiles re-centred on the replicates' median, so
+    the fusion difference does not shift it.
+    """
+    params = cfg["drift"]
+    n_rep = int(params["band_replicates"])
+    n_stories = heights.size
+    if n_rep < 2 or measured.sum() < 2:
+        return None
+    rng = np.random.default_rng(params["band_seed"])
+    sd = np.array([p.offset_sd_s for p in live])
+    w = slice(window.start, window.end)
+    peaks = np.full((n_rep, n_stories), np.nan)
+    for b in range(n_rep):
+        floor_acc = np.zeros((acc.shape[0], heights.size + 1))
+        ok = measured.copy()
+        for f in np.flatnonzero(measured):
+            members = np.flatnonzero(floors == f)
+            pick = rng.choice(members, size=members.size, replace=True)
+            shift_samples = rng.standard_normal(pick.size) * sd[pick] * fs
+            a = np.column_stack(
+                [_shift(acc[:, i], s) for i, s in zip(pick, shift_samples, strict=True)]
+            )
+            u = np.column_stack(
+                [_shift_mask(usable[:, i], s) for i, s in zip(pick, shift_samples, strict=True)]
+            )
+            wts = np.where(u, 1.0 / noise_var[pick], 0.0)
+            total = wts.sum(axis=1)
+            observed = total > 0
+            mean = np.where(
+                observed, (wts * np.nan_to_num(a)).sum(axis=1) / np.maximum(total, 1e-300), 0.0
+            )
+            floor_acc[:, f], _ = bridge.bridge_floor(
+                mean, observed, a, u, fs, max_bridge_s=cfg["bridge"]["max_bridge_s"]
+            )
+            if not observed[w].any():
+                ok[f] = False
+        disp = np.full((window.end - window.start, heights.size + 1), np.nan)
+        cols = np.flatnonzero(ok)
+        if cols.size < 2:
+            continue
+        disp[:, cols] = integrate.integrate_zupt(
+            floor_acc[:, cols], fs, window, highpass_hz=corner
+        ).disp_m
+        filled = drift.fill_missing_floors(disp, ok, heights)
+        peaks[b] = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
+    level = params["band_level"]
+    lo_q, hi_q = (1 - level) / 2, 1 - (1 - level) / 2
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: unknown stories
+        med = np.nanmedian(peaks, axis=0)
+        low = np.nanquantile(peaks, lo_q, axis=0) - med
+        high = np.nanquantile(peaks, hi_q, axis=0) - med
+    return low, high
+
+
+def _shift(x: np.ndarray, samples: float) -> np.ndarray:
+    """x moved later by ``samples`` (fractional), NaN-propagating linear interpolation."""
+    k = np.arange(x.size) - samples
+    lo = np.clip(np.floor(k).astype(int), 0, x.size - 1)
+    hi = np.clip(lo + 1, 0, x.size - 1)
+    frac = k - np.floor(k)
+    return (1 - frac) * x[lo] + frac * x[hi]
+
+
+def _shift_mask(m: np.ndarray, samples: float) -> np.ndarray:
+    k = np.clip(np.rint(np.arange(m.size) - samples).astype(int), 0, m.size - 1)
+    return m[k]
+
+
+def _stories(peak, band, sources) -> list[dict]:
+    out = []
+    for k, src in enumerate(sources):
+        entry = {"story": k + 1, "source": src}
+        if src == drift.UNKNOWN or np.isnan(peak[k]):
+            entry.update(source=drift.UNKNOWN, peak_idr=None)
+        else:
+            entry["peak_idr"] = round(float(peak[k]), 6)
+            if band is not None and np.isfinite(band[0][k]) and np.isfinite(band[1][k]):
+                entry["peak_idr_low"] = round(max(0.0, float(peak[k] + band[0][k])), 6)
+                entry["peak_idr_high"] = round(float(peak[k] + band[1][k]), 6)
+        out.append(entry)
+    return out
+
+
+def _tag(stories: list[dict], structure_type: str, cfg: dict) -> tuple[str, float | None, str]:
+    """The placard, never more definite than the data (see module docstring)."""
+    limits = cfg["tag"]["limits"]
+    known = [s for s in stories if s["peak_idr"] is not None]
+    if not known:
+        return "unknown", None, "no story could be estimated"
+    max_peak = max(s["peak_idr"] for s in known)
+    tag = tag_for_drift(max_peak, structure_type, limits)
+    unknown = len(known) < len(stories)
+    if unknown and tag != "red":
+        return (
+            "unknown",
+            max_peak,
+            "some stories could not be estimated and the others do not reach red",
+        )
+    lows = [s.get("peak_idr_low", s["peak_idr"]) for s in known]
+    highs = [s.get("peak_idr_high", s["peak_idr"]) for s in known]
+    tag_low = tag_for_drift(max(lows), structure_type, limits)
+    tag_high = tag_for_drift(max(highs), structure_type, limits)
+    rank = {t: i for i, t in enumerate(TAGS)}
+    if rank[tag_high] - rank[tag_low] >= 2:
+        return "unknown", max_peak, f"the 90 % band spans {tag_low} to {tag_high}"
+    return tag, max_peak, f"max peak drift {max_peak:.4f} ({tag}); 90 % band {tag_low}..{tag_high}"
+
+
+def _rejections(phones, unreadable):
+    out = list(unreadable)
+    for p in phones:
+        if p.reject_reason is not None:
+            out.append((p.floor, p.rec.device_id, p.reject_reason))
+    return out
+
+
+def _phone_provenance(p: _Phone) -> dict:
+    entry = {
+        "device_id": p.rec.device_id,
+        "floor": p.floor,
+        "model": p.rec.metadata.model,
+        "used": p.reject_reason is None,
+        "reason": p.reject_reason,
+        "stamps": list(p.stamp_notes),
+        "clock_offset_s": round(p.offset_s, 5),
+        "clock_offset_sd_s": round(p.offset_sd_s, 5),
+        "clock_trusted": p.clock_trusted,
+    }
+    if p.slip is not None:
+        entry["slip"] = {
+            "method": p.slip.method,
+            "mu_k_estimate": p.slip.mu_k_estimate,
+            "slip_fraction": round(float(p.slip.mask.mean()), 4),
+        }
+    entry.update({k: v for k, v in p.info.items() if not isinstance(v, np.ndarray)})
+    return entry
+
+
+def _unknown_result(building: io.Building, cfg: dict, rejected, reason: str) -> dict:
+    n = len(building.story_heights_m)
+    return {
+        "building_id": building.building_id,
+        "event": None,
+        "tag": "unknown",
+        "max_peak_idr": None,
+        "stories": [{"story": k + 1, "peak_idr": None, "source": "unknown"} for k in range(n)],
+        "floors": [
+            {
+                "floor": f,
+                "devices_used": [],
+                "devices_rejected": [
+                    {"device_id": d, "reason": r} for fl, d, r in rejected if fl == f
+                ],
+                "peak_displacement_m": None,
+            }
+            for f in range(n + 1)
+        ],
+        "provenance": {"config": cfg, "tag_reason": reason},
+    }
+
+
+def slip_mask_rows(recording: io.PhoneRecording, *, method: str = "kcof") -> np.ndarray:
+    """CONTRACT §6: one 0/1 sliding flag per input row, in input order.
+
+    The recording is cleaned and resampled on its own clock at its nominal
+    rate, denoised like the chain's step 1, the slip method runs on that
+    grid, and every input row takes the flag of its nearest grid sample
+    (rows inside gaps, where no grid sample holds data, are 0).
+    """
+    cfg = merge_config()
+    fs = float(recording.metadata.nominal_rate_hz)
+    clean = resample.clean_stamps(recording.time_s, fs)
+    t0 = float(clean.time_s[0])
+    own = resample.resample_uniform(
+        clean.time_s - t0,
+        np.asarray(recording.acc_m_s2)[clean.kept],
+        fs,
+        t0_s=0.0,
+        max_gap_periods=cfg["stamps"]["max_gap_periods"],
+    )
+    pre = _pre_event_slice(own, cfg)
+    acc = np.array(own.acc_m_s2)
+    sigma = np.nanstd(acc[pre], axis=0)
+    for axis in (0, 1):
+        acc[:, axis] = denoise_modwpt(acc[:, axis], fs, noise_sigma_m_s2=float(sigma[axis]))
+    result = slip.detect_slip(acc, fs, method=method, pre_event=pre, denoise=_identity)
+    index = resample.grid_index(own, clean.row_time_s - t0)
+    return (result.mask[index] & own.valid[index]).astype(np.int8)

@@ -1,0 +1,136 @@
+"""The assessment chain end to end on simulated buildings (pipeline.chain, `quaketag assess`)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from clients.sim import scenario
+from clients.sim.groundmotion import stochastic_ground_motion
+from pipeline.chain import assess_folder, merge_config, slip_mask_rows
+from pipeline.io import read_recording
+from service.cli import main
+
+BUILDING = {
+    "building_id": "c3",
+    "story_heights_m": [4.0, 3.6, 3.6],
+    "structure_type": "steel-moment-frame",
+    "first_period_s": 0.7,
+}
+MIX = [("galaxy-s7", "rubber-shell"), ("lg-g5", "grippy-shell"), ("galaxy-s5", "bare")]
+
+
+def build(tmp_path, *, skip=(), pga=3.0, seed=5, per_floor=MIX):
+    motion = stochastic_ground_motion(seed=seed, duration_s=12.0, pga_m_s2=pga)
+    phones = [
+        scenario.PhoneSpec(floor=f, model=m, surface=s)
+        for f in range(4)
+        if f not in skip
+        for m, s in per_floor
+    ]
+    result = scenario.simulate_scenario(motion, BUILDING, phones, seed=seed)
+    return scenario.write_scenario(result, tmp_path), result.truth
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    # 1.5 m/s^2 keeps the frame near elastic: its residual drift is small, and the
+    # high-pass the noise forces on the chain does not bias the peak (see pipeline.integrate)
+    folder, truth = build(tmp_path_factory.mktemp("full"), pga=1.5)
+    return assess_folder(folder), truth
+
+
+def test_result_follows_the_contract(full):
+    result, _ = full
+    assert result["building_id"] == "c3"
+    assert result["tag"] in {"green", "yellow", "red", "unknown"}
+    assert [s["story"] for s in result["stories"]] == [1, 2, 3]
+    assert [f["floor"] for f in result["floors"]] == [0, 1, 2, 3]
+    assert result["event"]["start"].endswith("Z") and result["event"]["end"].endswith("Z")
+    for story in result["stories"]:
+        assert story["source"] == "measured"
+        assert story["peak_idr_low"] <= story["peak_idr"] <= story["peak_idr_high"]
+    assert all(len(f["devices_used"]) == 3 for f in result["floors"])
+    assert result["provenance"]["config"]["version"] == 1
+
+
+def test_drift_is_close_to_the_truth(full):
+    """Three phones a floor, one of them a bare phone that slides: peak IDR within 12 %."""
+    result, truth = full
+    est = np.array([s["peak_idr"] for s in result["stories"]])
+    true = np.array([s["peak_idr"] for s in truth["stories"]])
+    assert np.all(np.abs(est - true) <= 0.12 * true), (est, true)
+    assert result["tag"] == truth["tag"]
+
+
+def test_clock_offsets_are_recovered(full):
+    result, truth = full
+    true = {d["device_id"]: d["clock_offset_s"] for d in truth["devices"]}
+    est = {p["device_id"]: p["clock_offset_s"] for p in result["provenance"]["phones"]}
+    errors = np.array([est[d] - true[d] for d in true])
+    # one common shift is the time base's own error; the relative offsets are what matter
+    assert np.max(np.abs(errors - np.median(errors))) < 0.02
+
+
+def test_floor_without_phones_is_interpolated(tmp_path):
+    folder, _ = build(tmp_path, skip=(2,))
+    result = assess_folder(folder)
+    assert [s["source"] for s in result["stories"]] == ["measured", "interpolated", "interpolated"]
+    assert result["floors"][2]["devices_used"] == []
+    assert result["floors"][2]["peak_displacement_m"] is not None
+
+
+def test_missing_roof_gives_unknown_stories_never_zero(tmp_path):
+    folder, _ = build(tmp_path, skip=(3,), pga=1.0)
+    result = assess_folder(folder)
+    top = result["stories"][2]
+    assert top["source"] == "unknown" and top["peak_idr"] is None
+    # the measured stories cannot rule out a higher drift up there: no definite tag unless red
+    assert result["tag"] in {"unknown", "red"}
+
+
+def test_a_broken_phone_is_rejected_not_fatal(tmp_path):
+    folder, _ = build(tmp_path, pga=2.0)
+    (folder / "c3-f1-p03.csv").write_text("time_s,ax_mps2,ay_mps2,az_mps2\n1.0,nan,0,9.8\n")
+    result = assess_folder(folder)
+    rejected = [r for f in result["floors"] for r in f["devices_rejected"]]
+    assert any(r["device_id"] == "c3-f1-p03" for r in rejected) or any(
+        u["stem"] == "c3-f1-p03" for u in result["provenance"]["unreadable"]
+    )
+    assert result["stories"][0]["peak_idr"] is not None
+
+
+def test_config_overrides_are_checked():
+    assert (
+        merge_config({"fuse": {"process_noise_m2_s4": 0.1}})["fuse"]["process_noise_m2_s4"] == 0.1
+    )
+    with pytest.raises(ValueError, match="unknown chain step"):
+        merge_config({"teleport": {}})
+    with pytest.raises(ValueError, match="unknown parameters"):
+        merge_config({"fuse": {"q": 1}})
+
+
+def test_cli_assess_and_slip(tmp_path, capsys):
+    folder, _ = build(tmp_path / "b", pga=2.5)
+    out = tmp_path / "result.json"
+    assert main(["assess", str(folder), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["building_id"] == "c3"
+    assert "c3:" in capsys.readouterr().out
+    stem = folder / "c3-f0-p02.csv"  # the bare phone on the ground floor
+    mask_path = tmp_path / "mask.csv"
+    assert main(["slip", str(stem), "--out", str(mask_path)]) == 0
+    rows = mask_path.read_text().splitlines()
+    assert rows[0] == "time_s,sliding"
+    recording = read_recording(stem)
+    assert len(rows) - 1 == recording.n_samples
+    labels = np.loadtxt(folder / "truth" / "c3-f0-p02.slip.csv", delimiter=",", skiprows=1)
+    mask = np.array([int(r.split(",")[1]) for r in rows[1:]])
+    assert np.mean(mask == labels[:, 1]) > 0.95
+    np.testing.assert_array_equal(mask, slip_mask_rows(recording))
+
+
+def test_cli_assess_reports_a_missing_folder(tmp_path, capsys):
+    assert main(["assess", str(tmp_path / "nope"), "--out", str(tmp_path / "r.json")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
