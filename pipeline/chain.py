@@ -193,6 +193,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
     band = _bootstrap_band(
         live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
     )
+    band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner)
     stories = _stories(peak, band, drift.story_sources(filled.floor_source))
     tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
 
@@ -458,7 +459,8 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     periods, common to all floors, cancel there, and what is left is the
     structure's response and the floors' independent noise, whose density is
     measured in the pre-event stillness. The corner is capped at a quarter of
-    the dominant drift frequency so the first mode is never filtered.
+    the dominant drift (displacement) frequency, near the first mode, so that
+    mode is never filtered.
     """
     setting = cfg["integrate"]["highpass"]
     if setting is None:
@@ -537,6 +539,27 @@ def _bootstrap_band(
         low = np.nanquantile(peaks, lo_q, axis=0) - med
         high = np.nanquantile(peaks, hi_q, axis=0) - med
     return low, high
+
+
+def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner):
+    """Add the high-pass's own uncertainty to the band (offsets from the estimate).
+
+    The corner trades noise against low-frequency drift (a yielded story's
+    residual drift sits there). The peaks recomputed with half the corner
+    bound how much the filter may be hiding; the band reaches out to them.
+    """
+    if corner is None or band is None or measured.sum() < 2:
+        return band
+    cols = np.flatnonzero(measured)
+    disp = np.full((window.end - window.start, heights.size + 1), np.nan)
+    disp[:, cols] = integrate.integrate_zupt(
+        floor_acc[:, cols], fs, window, highpass_hz=max(0.5 * corner, integrate.CORNER_BOUNDS_HZ[0])
+    ).disp_m
+    filled = drift.fill_missing_floors(disp, measured, heights)
+    softer = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights)) - peak
+    low, high = band
+    with np.errstate(invalid="ignore"):
+        return np.fmin(low, softer), np.fmax(high, softer)
 
 
 def _shift(x: np.ndarray, samples: float) -> np.ndarray:

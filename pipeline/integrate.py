@@ -243,13 +243,19 @@ def _butter_highpass(x: np.ndarray, fs: float, corner_hz: float) -> np.ndarray:
 def dominant_frequency_hz(
     acc_m_s2: np.ndarray, fs: float, band_hz: tuple[float, float] = (0.2, 10.0)
 ) -> float:
-    """Frequency of the largest smoothed Fourier amplitude within ``band_hz`` (all columns)."""
+    """Frequency of the largest smoothed DISPLACEMENT Fourier amplitude in ``band_hz``.
+
+    The acceleration spectrum is divided by omega^2 (summed over columns), so
+    for story drifts the answer is near the first mode rather than the
+    higher modes that dominate accelerations.
+    """
     acc = np.asarray(acc_m_s2, dtype=float)
     acc = acc[:, None] if acc.ndim == 1 else acc
     freqs = np.fft.rfftfreq(acc.shape[0], 1.0 / fs)
     power = np.sum(np.abs(np.fft.rfft(acc, axis=0)) ** 2, axis=1)
-    smooth = _octave_smooth(freqs, power, 1.0 / 6.0)
     inside = (freqs >= band_hz[0]) & (freqs <= band_hz[1])
     if not inside.any():
         raise ValueError(f"the record is too short to resolve {band_hz} Hz")
+    disp_power = np.where(freqs > 0, power / np.maximum(2 * np.pi * freqs, 1e-12) ** 4, 0.0)
+    smooth = _octave_smooth(freqs, disp_power, 1.0 / 6.0)
     return float(freqs[inside][np.argmax(smooth[inside])])

@@ -144,7 +144,9 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Simulate the demo building and print its truth (the end-to-end demo grows here)."""
+    """Simulate the demo building, assess it, and print the estimate beside the truth."""
+    from pipeline.chain import assess_folder
+
     sim_args = argparse.Namespace(
         ground_motion="stochastic:seed=7,pga_g=0.35,duration_s=25",
         scale=1.0,
@@ -156,7 +158,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out=args.out,
         quiet=False,
     )
-    return cmd_simulate(sim_args)
+    cmd_simulate(sim_args)
+    result = assess_folder(args.out)
+    truth = json.loads((Path(args.out) / "truth" / "truth.json").read_text())
+    print("\nassessment (quaketag assess) vs truth:")
+    print(f"  tag: {result['tag']} (true {truth['tag']})")
+    for est, true in zip(result["stories"], truth["stories"], strict=True):
+        value = "unknown" if est["peak_idr"] is None else f"{est['peak_idr']:.4f}"
+        band = ""
+        if "peak_idr_low" in est:
+            band = f"  90 % band {est['peak_idr_low']:.4f}-{est['peak_idr_high']:.4f}"
+        print(f"  story {est['story']}: {value} (true {true['peak_idr']:.4f}){band}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -67,8 +67,11 @@ other, but they must not run concurrently in threads of one process.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -511,10 +514,26 @@ def _build_model(
         ops.element("zeroLength", k, k - 1, k, "-mat", k, "-dir", 1, "-doRayleigh", 1)
 
 
+@contextlib.contextmanager
+def _without_stderr():
+    """Silence the C++ side's stderr (OpenSees warns on every -fullGenLapack solve)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _eigen_periods_current_model_s(n: int) -> np.ndarray:
     # ARPACK (the default) needs fewer modes than DOFs; the full LAPACK solver returns
-    # all N and is quick for the few DOFs of a shear building.
-    eigenvalues = np.asarray(ops.eigen("-fullGenLapack", n), dtype=float)
+    # all N and is quick for the few DOFs of a shear building (its "VERY SLOW" warning
+    # is about large models, so it is silenced).
+    with _without_stderr():
+        eigenvalues = np.asarray(ops.eigen("-fullGenLapack", n), dtype=float)
     if eigenvalues.size != n or not np.all(np.isfinite(eigenvalues) & (eigenvalues > 0.0)):
         raise RuntimeError(f"OpenSees eigen returned bad eigenvalues {eigenvalues}.")
     return np.sort(2.0 * np.pi / np.sqrt(eigenvalues))[::-1]
