@@ -108,7 +108,7 @@ def bridge_floor(
             report.unbridged_runs += 1
             report.unbridged_samples += end - start
             continue
-        target = float(np.mean(targets))
+        target = float(np.median(targets))  # robust to a phone whose 'stick' was not one
         # trapezoid integral over [start-1, end] of the line alone, then size the bump
         line_integral = dt * (0.5 * a_left + line.sum() + 0.5 * a_right)
         bump = s * (1.0 - s)

@@ -459,8 +459,8 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     periods, common to all floors, cancel there, and what is left is the
     structure's response and the floors' independent noise, whose density is
     measured in the pre-event stillness. The corner is capped at a quarter of
-    the dominant drift (displacement) frequency, near the first mode, so that
-    mode is never filtered.
+    the first-mode frequency (from the top-over-bottom transfer function), so
+    that mode is never filtered.
     """
     setting = cfg["integrate"]["highpass"]
     if setting is None:
@@ -473,8 +473,9 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
     psd = integrate.low_band_noise_psd(drift_acc[pre], fs)
     corner = integrate.snr_corner_hz(drift_acc, fs, window, psd)
-    dominant = integrate.dominant_frequency_hz(drift_acc[window.start : window.end], fs)
-    return float(min(corner, 0.25 * dominant))
+    w = slice(window.start, window.end)
+    f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)
+    return float(min(corner, 0.25 * f1))
 
 
 def _bootstrap_band(

@@ -89,7 +89,8 @@ def shaking_window(
     acc = np.asarray(acc_m_s2, dtype=float)
     acc = acc[:, None] if acc.ndim == 1 else acc
     width = max(1, round(ENVELOPE_WINDOW_S * fs))
-    rms = np.sqrt(uniform_filter1d(np.nan_to_num(acc) ** 2, size=width, axis=0, mode="nearest"))
+    mean_square = uniform_filter1d(np.nan_to_num(acc) ** 2, size=width, axis=0, mode="nearest")
+    rms = np.sqrt(np.maximum(mean_square, 0.0))  # the running sum can dip a hair below 0
     envelope = np.max(rms, axis=1)
     noise = float(np.max(np.atleast_1d(noise_sigma_m_s2)))
     threshold = max(START_THRESHOLD_SIGMA * noise, START_THRESHOLD_PEAK_FRACTION * envelope.max())
@@ -240,22 +241,24 @@ def _butter_highpass(x: np.ndarray, fs: float, corner_hz: float) -> np.ndarray:
     return signal.sosfiltfilt(sos, x, axis=0, padtype=None)
 
 
-def dominant_frequency_hz(
-    acc_m_s2: np.ndarray, fs: float, band_hz: tuple[float, float] = (0.2, 10.0)
+def first_mode_hz(
+    bottom_m_s2: np.ndarray,
+    top_m_s2: np.ndarray,
+    fs: float,
+    band_hz: tuple[float, float] = (0.2, 5.0),
 ) -> float:
-    """Frequency of the largest smoothed DISPLACEMENT Fourier amplitude in ``band_hz``.
+    """First-mode frequency from the transfer function |A_top| / |A_bottom|, Hz.
 
-    The acceleration spectrum is divided by omega^2 (summed over columns), so
-    for story drifts the answer is near the first mode rather than the
-    higher modes that dominate accelerations.
+    The classic system identification of an instrumented building: the
+    ratio of the smoothed Fourier amplitudes of the top and bottom records
+    peaks at the first mode. Accelerations are used because they are far
+    above the phones' noise in this band.
     """
-    acc = np.asarray(acc_m_s2, dtype=float)
-    acc = acc[:, None] if acc.ndim == 1 else acc
-    freqs = np.fft.rfftfreq(acc.shape[0], 1.0 / fs)
-    power = np.sum(np.abs(np.fft.rfft(acc, axis=0)) ** 2, axis=1)
+    freqs = np.fft.rfftfreq(np.asarray(bottom_m_s2).size, 1.0 / fs)
+    low = _octave_smooth(freqs, np.abs(np.fft.rfft(bottom_m_s2)), 1.0 / 6.0)
+    high = _octave_smooth(freqs, np.abs(np.fft.rfft(top_m_s2)), 1.0 / 6.0)
     inside = (freqs >= band_hz[0]) & (freqs <= band_hz[1])
     if not inside.any():
-        raise ValueError(f"the record is too short to resolve {band_hz} Hz")
-    disp_power = np.where(freqs > 0, power / np.maximum(2 * np.pi * freqs, 1e-12) ** 4, 0.0)
-    smooth = _octave_smooth(freqs, disp_power, 1.0 / 6.0)
-    return float(freqs[inside][np.argmax(smooth[inside])])
+        raise ValueError(f"the records are too short to resolve {band_hz} Hz")
+    ratio = high[inside] / np.maximum(low[inside], 1e-12)
+    return float(freqs[inside][np.argmax(ratio)])
