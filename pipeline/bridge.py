@@ -75,13 +75,18 @@ def bridge_floor(
     fs: float,
     *,
     max_bridge_s: float = MAX_BRIDGE_S,
+    base_m_s2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, BridgeReport]:
     """Fill the unobserved runs of one floor's fused acceleration.
 
     ``floor_acc_m_s2`` (n,): fused acceleration, meaningful where
     ``observed``; ``phone_acc_m_s2`` (n, m): this floor's phones on the same
     grid (NaN where missing); ``phone_usable`` (n, m): True where a phone
-    sticks and has data. Returns the filled record (a new array) and a report.
+    sticks and has data. ``base_m_s2`` (n,), optional: a prior shape for the
+    fill (e.g. the neighbouring floors' motion interpolated over height);
+    the fill is then that shape, corrected to meet the end values and the
+    velocity constraint, instead of a straight line. Returns the filled
+    record (a new array) and a report.
     """
     acc = np.array(floor_acc_m_s2, dtype=float)
     observed = np.asarray(observed, dtype=bool)
@@ -100,6 +105,9 @@ def bridge_floor(
         a_left, a_right = acc[start - 1], acc[end]
         s = (np.arange(start, end) - (start - 1)) / (end - (start - 1))
         line = a_left + (a_right - a_left) * s
+        if base_m_s2 is not None and np.all(np.isfinite(base_m_s2[start - 1 : end + 1])):
+            b = base_m_s2
+            line = b[start:end] + (a_left - b[start - 1]) * (1 - s) + (a_right - b[end]) * s
         targets = []
         if end - start <= max_run:
             targets = _run_integrals(acc, observed, phones, usable, start, end, max_span, dt)

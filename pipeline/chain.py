@@ -51,7 +51,7 @@ DEFAULT_CONFIG: dict = {
     "pre_event": {"start_s": 0.5, "end_s": 9.5},
     "denoise": {"method": "modwpt", "wavelet": "db4", "level": 4},
     "slip": {"method": "kcof", "fusion_dilation_s": 0.015},
-    "sync": {"max_offset_s": 2.0, "floor_band_top_hz": 1.5},
+    "sync": {"max_offset_s": 2.0, "floor_band_top_hz": 1.5, "ntp_sd_s": 0.02},
     "consensus": {
         "k_sigma": consensus.K_SIGMA,
         "relative": consensus.RELATIVE,
@@ -144,6 +144,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no usable phones")
 
     _synchronise(live, fs, cfg)
+    _reanchor_floors(live, cfg)
     grid_t0, n_grid = _building_grid(live, fs)
     for p in live:
         _to_building_grid(p, grid_t0, n_grid, fs, cfg)
@@ -162,7 +163,9 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
         process_noise_m2_s4=cfg["fuse"]["process_noise_m2_s4"],
     )
 
-    floor_acc, bridge_reports = _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg)
+    floor_acc, bridge_reports = _bridge_floors(
+        fused, acc, usable, floors, n_floors, fs, cfg, heights
+    )
     has_data = np.array([np.any(floors == f) for f in range(n_floors)])
     noise_sigma = float(np.sqrt(np.median(noise_var)))
     try:
@@ -321,6 +324,7 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
             weights=weights,
             start_s=starts,
             max_offset_s=cfg["sync"]["max_offset_s"],
+            clock_sd_s=cfg["sync"]["ntp_sd_s"],
             floor_band_hz=(0.1, top),
             coarse_band_hz=(0.1, min(0.5, top / 2)),
         )
@@ -332,6 +336,37 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
         p.offset_s = float(offsets.offset_s[i])
         p.offset_sd_s = float(offsets.sd_s[i])
         p.clock_trusted = bool(offsets.clock_trusted[i])
+
+
+def _reanchor_floors(phones: list[_Phone], cfg: dict) -> None:
+    """Trust a floor's own clocks over a cross-floor lag that contradicts them all.
+
+    Phones on one floor are tied to each other precisely (same motion); floors
+    are tied to each other by a model (modal subspace) that a strongly
+    yielding building can break. If every phone of a floor with at least two
+    phones comes out shifted by the same amount, well beyond NTP's error,
+    while its phones' clocks agree among themselves, the alternative, that
+    all of them are off by that same amount, is far less likely (about 0.1
+    each, independently, and agreeing within milliseconds) than a wrong
+    cross-floor lag. Such a floor keeps its within-floor offsets and is
+    re-anchored on the median of its phones' own clocks; its uncertainty
+    becomes the NTP error of that median.
+    """
+    ntp_sd = cfg["sync"]["ntp_sd_s"]
+    for f in sorted({p.floor for p in phones}):
+        on = [p for p in phones if p.floor == f]
+        if len(on) < 2:
+            continue
+        offsets = np.array([p.offset_s for p in on])
+        centre = float(np.median(offsets))
+        agree = np.abs(offsets - centre) <= 3 * ntp_sd
+        if abs(centre) <= 3 * ntp_sd or agree.sum() < max(2, math.ceil(len(on) / 2)):
+            continue
+        for p in on:
+            p.offset_s -= centre
+            p.offset_sd_s = max(p.offset_sd_s, ntp_sd / math.sqrt(agree.sum()))
+            p.clock_trusted = abs(p.offset_s) <= 3 * ntp_sd
+            p.info["sync_reanchored_s"] = round(-centre, 5)
 
 
 def _building_grid(phones: list[_Phone], fs: float) -> tuple[float, int]:
@@ -373,13 +408,16 @@ def _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg) -> None:
             live[i].info["consensus_rejected_fraction"] = round(float(bad[:, j].mean()), 4)
 
 
-def _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg):
+def _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg, heights):
+    """Bridge every floor's unobserved runs, shaped by its neighbours' motion."""
     out = np.array(fused.acc_m_s2)
     reports = {}
+    elevation = drift.floor_elevations_m(heights)
     for f in range(n_floors):
         on = floors == f
         if not on.any():
             continue
+        base = _height_base(fused.acc_m_s2, fused.observed, elevation, f)
         out[:, f], reports[f] = bridge.bridge_floor(
             fused.acc_m_s2[:, f],
             fused.observed[:, f],
@@ -387,8 +425,38 @@ def _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg):
             usable[:, on],
             fs,
             max_bridge_s=cfg["bridge"]["max_bridge_s"],
+            base_m_s2=base,
         )
     return out, reports
+
+
+def _height_base(acc, observed, elevation, f) -> np.ndarray:
+    """Floor ``f``'s acceleration guessed from the nearest observed floors at each instant.
+
+    Linear in elevation between the nearest observed floor below and above
+    (floors move in a smooth shape over height), or extrapolated from the two
+    nearest on one side for the top or bottom floor; NaN where neither is
+    possible. The bridge corrects it to the ends and the velocity constraint.
+    """
+    base = np.full(acc.shape[0], np.nan)
+    need = np.flatnonzero(~observed[:, f])
+    for k in need:
+        seen = np.flatnonzero(observed[k])
+        below, above = seen[seen < f], seen[seen > f]
+        if below.size and above.size:
+            lo, hi = below[-1], above[0]
+        elif below.size >= 2:
+            lo, hi = below[-2], below[-1]
+        elif above.size >= 2:
+            lo, hi = above[0], above[1]
+        else:
+            continue
+        w = (elevation[f] - elevation[lo]) / (elevation[hi] - elevation[lo])
+        base[k] = acc[k, lo] + w * (acc[k, hi] - acc[k, lo])
+    for k in (need - 1, need + 1):  # the run's end samples anchor the shape
+        k = k[(k >= 0) & (k < acc.shape[0])]
+        base[k] = np.where(np.isnan(base[k]), acc[k, f], base[k])
+    return base
 
 
 def _floor_coverage(fused, reports, has_data, window, fs, cfg):
