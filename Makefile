@@ -56,6 +56,9 @@ bench: $(VENV)/.installed-dev
 	$(PY) -m bench.friction_models
 	$(PY) -m bench.sliding_spectra --ground-motions $(GROUND_MOTIONS)
 	$(PY) -m bench.sampling_rate
+	$(PY) -m bench.denoise --ground-motions $(GROUND_MOTIONS)
+	$(PY) -m bench.sync --ground-motions $(GROUND_MOTIONS)
+	$(PY) -m bench.assess --ground-motions $(GROUND_MOTIONS)
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache
