@@ -39,9 +39,11 @@ The wavelet (db2 to sym8) and level (3 to 5) changed the RMSE by under 2 %.
 
 Boundaries and gaps
 -------------------
-Records are extended by half-sample reflection to 2n before the circular transforms and
-cropped back, so the start and end of a record are not mixed by the wrap-around (a record
-whose ends are still moving gets a few samples of error there, where the reflection folds the
+Records are extended by half-sample reflection (to a fast FFT length,
+:func:`pipeline.wavelets.reflect`) before the circular transforms and cropped
+back, so the start and end of a record are not mixed by the wrap-around (a
+record whose ends are still moving gets a few samples of error there, where the
+reflection folds the
 slope; contract records start and end in stillness). NaN samples
 (gaps left by gap-aware resampling) are filled by linear interpolation (constant beyond the
 ends) for the transform only, and are NaN again in the output. An all-NaN input raises
@@ -168,7 +170,7 @@ def estimate_noise_sigma(
     notes.
     """
     x, _ = _check_signal(acc_m_s2)
-    top = wavelets.modwpt_node(np.concatenate([x, x[::-1]]), wavelet, level, 2**level - 1)
+    top = wavelets.modwpt_node(wavelets.reflect(x), wavelet, level, 2**level - 1)
     return 2.0 ** (level / 2.0) * _mad_sigma(top[: x.size])
 
 
@@ -212,7 +214,7 @@ def denoise_modwpt(
     _check_common(rule, threshold_sigmas, keep_below_hz, noise_sigma_m_s2)
     x, bad = _check_signal(acc_m_s2)
     n = x.size
-    nodes = wavelets.modwpt(np.concatenate([x, x[::-1]]), wavelet, level)
+    nodes = wavelets.modwpt(wavelets.reflect(x), wavelet, level)
     sigma = (
         2.0 ** (level / 2.0) * _mad_sigma(nodes[-1, :n])
         if noise_sigma_m_s2 is None
@@ -247,7 +249,7 @@ def denoise_modwt(
     _check_common(rule, threshold_sigmas, keep_below_hz, noise_sigma_m_s2)
     x, bad = _check_signal(acc_m_s2)
     n = x.size
-    coeffs = wavelets.modwt(np.concatenate([x, x[::-1]]), wavelet, level)
+    coeffs = wavelets.modwt(wavelets.reflect(x), wavelet, level)
     sigma = (
         math.sqrt(2.0) * _mad_sigma(coeffs[0, :n])
         if noise_sigma_m_s2 is None

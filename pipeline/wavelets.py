@@ -34,6 +34,7 @@ from functools import lru_cache
 import numpy as np
 import pywt
 from scipy import signal
+from scipy.fft import next_fast_len
 
 __all__ = [
     "DEFAULT_MIN_STEP_M_S2",
@@ -45,6 +46,7 @@ __all__ = [
     "modwpt_node",
     "modwt",
     "multiscale_product",
+    "reflect",
     "wavelet_edges",
 ]
 
@@ -305,9 +307,17 @@ def _fill_nan(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return filled, bad
 
 
-def _reflect(x: np.ndarray) -> np.ndarray:
-    """Half-sample symmetric extension to 2n, so circular filters see no jump at the wrap."""
-    return np.concatenate([x, x[::-1]])
+def reflect(x: np.ndarray) -> np.ndarray:
+    """Half-sample symmetric extension, so circular filters see no jump at the wrap.
+
+    x is followed by its mirror image; between them the last value is
+    repeated just enough to reach ``scipy.fft.next_fast_len`` (every junction
+    stays continuous; a record of 18,001 samples otherwise costs an FFT four
+    times slower). Transform the result and keep the first ``x.size`` samples.
+    """
+    n = x.size
+    pad = next_fast_len(2 * n, real=True) - 2 * n
+    return np.concatenate([x, np.full(pad, x[-1]), x[::-1]])
 
 
 def _raw_components(x: np.ndarray, wavelet: str, j1: int) -> np.ndarray:
@@ -351,7 +361,7 @@ def edge_components(acc_m_s2: np.ndarray, *, wavelet: str = "db1", j1: int = 3) 
     filled, bad = _fill_nan(x)
     n = x.size
     lag, _ = _step_response(name, j1)
-    comps = np.roll(_raw_components(_reflect(filled), name, j1), -lag, axis=1)[:, :n]
+    comps = np.roll(_raw_components(reflect(filled), name, j1), -lag, axis=1)[:, :n]
     comps[:, bad] = np.nan
     return comps
 
