@@ -49,6 +49,8 @@ class BridgeReport:
     unbridged_runs: int = 0
     unbridged_samples: int = 0
     velocity_spread_m_s: list[float] = field(default_factory=list)
+    unbridged: list[tuple[int, int]] = field(default_factory=list)
+    """[start, end) of every run filled without a velocity constraint, edges included."""
 
     def as_dict(self) -> dict:
         return {
@@ -101,7 +103,8 @@ def bridge_floor(
     max_span = round(MAX_CONSTRAINT_SPAN_S * fs)
     for start, end in runs_of(~observed):
         if start == 0 or end == n:
-            continue  # before the first or after the last observation: nothing to anchor to
+            report.unbridged.append((start, end))  # nothing to anchor to on one side
+            continue
         a_left, a_right = acc[start - 1], acc[end]
         s = (np.arange(start, end) - (start - 1)) / (end - (start - 1))
         line = a_left + (a_right - a_left) * s
@@ -115,6 +118,7 @@ def bridge_floor(
             acc[start:end] = line
             report.unbridged_runs += 1
             report.unbridged_samples += end - start
+            report.unbridged.append((start, end))
             continue
         target = float(np.median(targets))  # robust to a phone whose 'stick' was not one
         # trapezoid integral over [start-1, end] of the line alone, then size the bump

@@ -3,8 +3,9 @@
 The six steps of seed Ch. 5 (Fig. 5-1), made robust for real phones in real
 buildings, run in this order on every building:
 
-``stamps``    clean each phone's stamps and resample it on its own clock
-              (gaps longer than two of its periods stay missing);
+``stamps``    clean each phone's stamps and resample it on its own clock at
+              the grid rate (gaps longer than two of its own periods, or two
+              grid periods for a phone faster than the grid, stay missing);
 ``denoise``   MODWPT shrinkage of x and y with the phone's pre-event noise (step 1);
 ``slip``      per-phone slip mask (step 3; needs no common clock, so it runs
               before the synchronisation, which then ignores sliding samples);
@@ -40,7 +41,7 @@ from scipy.ndimage import binary_dilation
 
 from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, slip, sync
 from pipeline.denoise import denoise_modwpt
-from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, tag_for_drift
+from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
 CONFIG_VERSION = 1
@@ -77,16 +78,26 @@ DEFAULT_CONFIG: dict = {
 def merge_config(overrides: dict | None = None) -> dict:
     """The default config with ``overrides`` merged in (one level deep per step)."""
     cfg = copy.deepcopy(DEFAULT_CONFIG)
-    for step, params in (overrides or {}).items():
-        if step not in cfg:
-            raise ValueError(f"unknown chain step {step!r}; steps are {sorted(cfg)}")
-        if isinstance(cfg[step], dict) and isinstance(params, dict):
-            unknown = set(params) - set(cfg[step]) - ({"limits"} if step == "tag" else set())
-            if unknown:
-                raise ValueError(f"unknown parameters {sorted(unknown)} for step {step!r}")
-            cfg[step].update(params)
-        else:
-            cfg[step] = params
+    if overrides is None:
+        return cfg
+    if not isinstance(overrides, dict):
+        raise ValueError(
+            f"chain overrides must be an object of steps, got {type(overrides).__name__}"
+        )
+    for step, params in overrides.items():
+        if step not in cfg or step == "version":
+            raise ValueError(
+                f"unknown chain step {step!r}; steps are {sorted(set(cfg) - {'version'})}"
+            )
+        if not isinstance(params, dict):
+            raise ValueError(f"parameters of step {step!r} must be an object, got {params!r}")
+        unknown = set(params) - set(cfg[step])
+        if unknown:
+            raise ValueError(f"unknown parameters {sorted(unknown)} for step {step!r}")
+        cfg[step].update(params)
+    fs = cfg["stamps"]["grid_fs_hz"]
+    if not (isinstance(fs, (int, float)) and not isinstance(fs, bool) and fs > 0):
+        raise ValueError(f"stamps.grid_fs_hz must be a positive number, got {fs!r}")
     return cfg
 
 
@@ -123,6 +134,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
     """The assessment of one building (CONTRACT §3 plus ``provenance``)."""
     cfg = merge_config(config)
     building = reading.building
+    drift_limits(building.structure_type, cfg["tag"]["limits"])  # fail before the work
     heights = np.asarray(building.story_heights_m, dtype=float)
     n_floors = heights.size + 1
     fs = float(cfg["stamps"]["grid_fs_hz"])
@@ -331,6 +343,8 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
     except ValueError as exc:
         for p in phones:
             p.info["sync"] = f"clock offsets not estimated ({exc}); phone clocks used as they are"
+            p.clock_trusted = False
+            p.offset_sd_s = cfg["sync"]["ntp_sd_s"]
         return
     for i, p in enumerate(phones):
         p.offset_s = float(offsets.offset_s[i])
@@ -470,7 +484,7 @@ def _floor_coverage(fused, reports, has_data, window, fs, cfg):
         else:
             observed = float(fused.observed[w, f].mean())
             rep = reports[f]
-            unbridged = _unbridged_in_window(fused.observed[:, f], window, fs, cfg)
+            unbridged = _unbridged_in_window(rep, window)
             entry.update(
                 {
                     "observed_fraction": round(observed, 4),
@@ -496,13 +510,12 @@ def _floor_coverage(fused, reports, has_data, window, fs, cfg):
     return info, measured
 
 
-def _unbridged_in_window(observed: np.ndarray, window, fs: float, cfg: dict) -> float:
-    max_run = round(cfg["bridge"]["max_bridge_s"] * fs)
+def _unbridged_in_window(report: bridge.BridgeReport, window) -> float:
+    """Seconds of the shaking window the bridge had to fill without a velocity constraint."""
     total = 0
-    for start, end in bridge.runs_of(~observed[window.start : window.end]):
-        if end - start > max_run or start == 0 or end == window.end - window.start:
-            total += end - start
-    return total / fs
+    for start, end in report.unbridged:
+        total += max(0, min(end, window.end) - max(start, window.start))
+    return total / window.fs
 
 
 def _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg):
@@ -554,9 +567,10 @@ def _bootstrap_band(
     Each replicate draws every measured floor's phones with replacement,
     jitters every phone's clock by its offset sd, fuses by the inverse-variance
     mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
-    cheap enough to repeat), bridges and integrates as the estimate does. The
-    band is the replicate quantiles re-centred on the replicates' median, so
-    the fusion difference does not shift it.
+    cheap enough to repeat), bridges (without the neighbours' shape) and
+    integrates as the estimate does. The band is the replicate quantiles
+    re-centred on the replicates' median, so the fusion difference does not
+    shift it.
     """
     params = cfg["drift"]
     n_rep = int(params["band_replicates"])
@@ -580,6 +594,7 @@ def _bootstrap_band(
             u = np.column_stack(
                 [_shift_mask(usable[:, i], s) for i, s in zip(pick, shift_samples, strict=True)]
             )
+            u &= np.isfinite(a)  # a shift next to a gap interpolates into it
             wts = np.where(u, 1.0 / noise_var[pick], 0.0)
             total = wts.sum(axis=1)
             observed = total > 0
@@ -661,15 +676,21 @@ def _stories(peak, band, sources) -> list[dict]:
 
 
 def _tag(stories: list[dict], structure_type: str, cfg: dict) -> tuple[str, float | None, str]:
-    """The placard, never more definite than the data (see module docstring)."""
+    """The placard, never more definite than the data.
+
+    ``unknown`` when no story could be estimated, when some could not and the
+    others do not reach red, or when the 90 % band spans green to red.
+    Otherwise the most severe tag the 90 % band reaches: a green placard is
+    posted only when the whole band is green (the point estimate's tag is in
+    the reason). Erring to the more restrictive placard is ATC-20's practice.
+    """
     limits = cfg["tag"]["limits"]
     known = [s for s in stories if s["peak_idr"] is not None]
     if not known:
         return "unknown", None, "no story could be estimated"
     max_peak = max(s["peak_idr"] for s in known)
-    tag = tag_for_drift(max_peak, structure_type, limits)
-    unknown = len(known) < len(stories)
-    if unknown and tag != "red":
+    point = tag_for_drift(max_peak, structure_type, limits)
+    if len(known) < len(stories) and point != "red":
         return (
             "unknown",
             max_peak,
@@ -682,7 +703,14 @@ def _tag(stories: list[dict], structure_type: str, cfg: dict) -> tuple[str, floa
     rank = {t: i for i, t in enumerate(TAGS)}
     if rank[tag_high] - rank[tag_low] >= 2:
         return "unknown", max_peak, f"the 90 % band spans {tag_low} to {tag_high}"
-    return tag, max_peak, f"max peak drift {max_peak:.4f} ({tag}); 90 % band {tag_low}..{tag_high}"
+    return (
+        tag_high,
+        max_peak,
+        (
+            f"max peak drift {max_peak:.4f} ({point}); 90 % band {tag_low}..{tag_high}; "
+            f"placard {tag_high}"
+        ),
+    )
 
 
 def _rejections(phones, unreadable):
@@ -759,7 +787,14 @@ def slip_mask_rows(recording: io.PhoneRecording, *, method: str = "kcof") -> np.
     )
     pre = _pre_event_slice(own, cfg)
     acc = np.array(own.acc_m_s2)
+    if acc[pre].shape[0] < 2 or np.mean(own.valid[pre]) < 0.8:
+        raise ValueError(
+            f"{recording.device_id}: no pre-event stillness in the first "
+            f"{cfg['pre_event']['end_s']} s to measure the noise (CONTRACT §1 asks for >= 10 s)"
+        )
     sigma = np.nanstd(acc[pre], axis=0)
+    if not np.all(sigma[:2] > 0):
+        raise ValueError(f"{recording.device_id}: pre-event record is constant (sensor stuck)")
     for axis in (0, 1):
         acc[:, axis] = denoise_modwpt(acc[:, axis], fs, noise_sigma_m_s2=float(sigma[axis]))
     result = slip.detect_slip(acc, fs, method=method, pre_event=pre, denoise=_identity)

@@ -137,6 +137,8 @@ def integrate_zupt(
         raise ValueError("acceleration has NaN or infinite samples inside the shaking window")
     pad = 0
     if highpass_hz is not None:
+        if not 0 < highpass_hz < fs / 2:
+            raise ValueError(f"high-pass corner {highpass_hz} Hz must lie in (0, {fs / 2})")
         pad = round(1.5 * HIGHPASS_ORDER / highpass_hz * fs)
         widths = [(pad, pad)] + [(0, 0)] * (acc.ndim - 1)
         acc = _butter_highpass(np.pad(acc, widths), fs, highpass_hz)

@@ -51,7 +51,10 @@ def _load_motion(spec: str, scale: float):
 
 def _read_json(path: str, what: str) -> dict:
     try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        if not isinstance(doc, dict):
+            raise CliError(f"{what} {path} must hold a JSON object")
+        return doc
     except OSError as exc:
         raise CliError(f"cannot read {what} {path}: {exc.strerror}") from exc
     except json.JSONDecodeError as exc:
@@ -139,8 +142,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def _write_atomic(path: Path, text: str) -> None:
     """Write via a temporary file and rename, so a failure never leaves half a file."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise CliError(f"cannot write {path}: {exc.strerror}") from exc
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -100,6 +100,15 @@ def test_a_broken_phone_is_rejected_not_fatal(tmp_path):
     assert result["stories"][0]["peak_idr"] is not None
 
 
+@pytest.mark.parametrize(("pga", "seed"), [(2.0, 5), (2.0, 3)])
+def test_placard_is_never_less_severe_than_the_truth(tmp_path, pga, seed):
+    """Yielding frames whose drift the high-pass underestimates: the band still decides."""
+    folder, truth = build(tmp_path, pga=pga, seed=seed)
+    result = assess_folder(folder)
+    order = ["green", "yellow", "red"]
+    assert result["tag"] == "unknown" or order.index(result["tag"]) >= order.index(truth["tag"])
+
+
 def test_config_overrides_are_checked():
     assert (
         merge_config({"fuse": {"process_noise_m2_s4": 0.1}})["fuse"]["process_noise_m2_s4"] == 0.1
@@ -108,6 +117,12 @@ def test_config_overrides_are_checked():
         merge_config({"teleport": {}})
     with pytest.raises(ValueError, match="unknown parameters"):
         merge_config({"fuse": {"q": 1}})
+    with pytest.raises(ValueError, match="must be an object"):
+        merge_config({"fuse": 5})
+    with pytest.raises(ValueError, match="object of steps"):
+        merge_config([1])
+    with pytest.raises(ValueError, match="grid_fs_hz"):
+        merge_config({"stamps": {"grid_fs_hz": 0}})
 
 
 def test_cli_assess_and_slip(tmp_path, capsys):
@@ -128,6 +143,19 @@ def test_cli_assess_and_slip(tmp_path, capsys):
     mask = np.array([int(r.split(",")[1]) for r in rows[1:]])
     assert np.mean(mask == labels[:, 1]) > 0.95
     np.testing.assert_array_equal(mask, slip_mask_rows(recording))
+
+
+def test_cli_reports_unwritable_output_and_bad_config(tmp_path, capsys):
+    folder, _ = build(tmp_path / "b", pga=1.0)
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1]")
+    assert (
+        main(["assess", str(folder), "--out", str(tmp_path / "r.json"), "--config", str(bad)]) == 2
+    )
+    assert "JSON object" in capsys.readouterr().err
+    missing_dir = tmp_path / "nowhere" / "mask.csv"
+    assert main(["slip", str(folder / "c3-f0-p00.csv"), "--out", str(missing_dir)]) == 2
+    assert "cannot write" in capsys.readouterr().err
 
 
 def test_cli_assess_reports_a_missing_folder(tmp_path, capsys):
