@@ -61,7 +61,12 @@ DEFAULT_CONFIG: dict = {
     },
     "fuse": {"process_noise_m2_s4": fusion.DEFAULT_PROCESS_NOISE_M2_S4},
     "bridge": {"max_bridge_s": bridge.MAX_BRIDGE_S},
-    "integrate": {"highpass": "snr"},
+    "integrate": {
+        "highpass": "snr",
+        # a zero-phase 4th-order Butterworth at f1/2 passes f1 at 0.996
+        "corner_cap_f1_fraction": 0.5,
+        "band_corner_fraction": 0.35,
+    },
     "drift": {
         "min_observed_fraction": 0.5,
         "max_unbridged_s": 0.1,
@@ -208,7 +213,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
     band = _bootstrap_band(
         live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
     )
-    band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner)
+    band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg)
     stories = _stories(peak, band, drift.story_sources(filled.floor_source))
     tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
 
@@ -539,9 +544,10 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     a_k - a_(k-1) of adjacent measured floors: the ground motion's long
     periods, common to all floors, cancel there, and what is left is the
     structure's response and the floors' independent noise, whose density is
-    measured in the pre-event stillness. The corner is capped at a quarter of
-    the first-mode frequency (from the top-over-bottom transfer function), so
-    that mode is never filtered.
+    measured in the pre-event stillness. The corner is capped at
+    ``corner_cap_f1_fraction`` (default a half) of the first-mode frequency
+    (from the top-over-bottom transfer function), so that mode is never
+    filtered.
     """
     setting = cfg["integrate"]["highpass"]
     if setting is None:
@@ -556,7 +562,7 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     corner = integrate.snr_corner_hz(drift_acc, fs, window, psd)
     w = slice(window.start, window.end)
     f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)
-    return float(min(corner, 0.25 * f1))
+    return float(min(corner, cfg["integrate"]["corner_cap_f1_fraction"] * f1))
 
 
 def _bootstrap_band(
@@ -625,19 +631,23 @@ def _bootstrap_band(
     return low, high
 
 
-def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner):
+def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg):
     """Add the high-pass's own uncertainty to the band (offsets from the estimate).
 
     The corner trades noise against low-frequency drift (a yielded story's
-    residual drift sits there). The peaks recomputed with half the corner
-    bound how much the filter may be hiding; the band reaches out to them.
+    residual drift sits there). The peaks recomputed with a lower corner
+    (``band_corner_fraction`` of it) bound how much the filter may be hiding;
+    the band reaches out to them.
     """
     if corner is None or band is None or measured.sum() < 2:
         return band
     cols = np.flatnonzero(measured)
     disp = np.full((window.end - window.start, heights.size + 1), np.nan)
+    softer_corner = max(
+        cfg["integrate"]["band_corner_fraction"] * corner, integrate.CORNER_BOUNDS_HZ[0]
+    )
     disp[:, cols] = integrate.integrate_zupt(
-        floor_acc[:, cols], fs, window, highpass_hz=max(0.5 * corner, integrate.CORNER_BOUNDS_HZ[0])
+        floor_acc[:, cols], fs, window, highpass_hz=softer_corner
     ).disp_m
     filled = drift.fill_missing_floors(disp, measured, heights)
     softer = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights)) - peak
