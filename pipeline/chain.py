@@ -171,17 +171,8 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
     floors = np.array([p.floor for p in live])
     noise_var = np.array([p.noise_var_x for p in live])
     _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg)
-    fused = fusion.fuse_floors(
-        acc,
-        usable,
-        floors,
-        noise_var,
-        n_floors,
-        process_noise_m2_s4=cfg["fuse"]["process_noise_m2_s4"],
-    )
-
-    floor_acc, bridge_reports = _bridge_floors(
-        fused, acc, usable, floors, n_floors, fs, cfg, heights
+    fused, floor_acc, bridge_reports = _fuse_and_bridge(
+        acc, usable, floors, noise_var, n_floors, fs, cfg, heights
     )
     has_data = np.array([np.any(floors == f) for f in range(n_floors)])
     noise_sigma = float(np.sqrt(np.median(noise_var)))
@@ -195,6 +186,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no shaking found")
 
     usable_w = usable[window.start : window.end]
+    dropped = []
     for i, p in enumerate(live):
         frac = float(usable_w[:, i].mean())
         p.info["usable_fraction_in_window"] = round(frac, 4)
@@ -204,6 +196,13 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
                 if p.sliding[window.start : window.end].mean() > 0.5
                 else "no usable data during the shaking"
             )
+            dropped.append(i)
+    if dropped:
+        # a rejected phone must not feed the floor at all: fuse and bridge again without it
+        usable[:, dropped] = False
+        fused, floor_acc, bridge_reports = _fuse_and_bridge(
+            acc, usable, floors, noise_var, n_floors, fs, cfg, heights
+        )
 
     floor_info, measured = _floor_coverage(fused, bridge_reports, has_data, window, fs, cfg)
     disp, corner = _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg)
@@ -425,6 +424,20 @@ def _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg) -> None:
         usable[:, on] &= ~bad
         for j, i in enumerate(on):
             live[i].info["consensus_rejected_fraction"] = round(float(bad[:, j].mean()), 4)
+
+
+def _fuse_and_bridge(acc, usable, floors, noise_var, n_floors, fs, cfg, heights):
+    """Steps 4 and the bridge: fused floor records, bridged, and the bridge reports."""
+    fused = fusion.fuse_floors(
+        acc,
+        usable,
+        floors,
+        noise_var,
+        n_floors,
+        process_noise_m2_s4=cfg["fuse"]["process_noise_m2_s4"],
+    )
+    floor_acc, reports = _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg, heights)
+    return fused, floor_acc, reports
 
 
 def _bridge_floors(fused, acc, usable, floors, n_floors, fs, cfg, heights):
