@@ -60,6 +60,7 @@ import pywt
 from scipy import signal
 
 from pipeline import wavelets
+from pipeline.checks import sampling_rate_hz
 
 __all__ = [
     "DEFAULT_KEEP_BELOW_HZ",
@@ -89,16 +90,6 @@ DEFAULT_KEEP_BELOW_HZ = 12.5
 
 _MAD_TO_SIGMA = 1.0 / 0.6744897501960817
 """1 / Phi^-1(3/4): converts a median absolute deviation of Gaussian data to its sigma."""
-
-
-def _check_fs(fs: object) -> float:
-    if (
-        isinstance(fs, bool)
-        or not isinstance(fs, numbers.Real)
-        or not (math.isfinite(fs) and fs > 0)
-    ):
-        raise ValueError(f"fs must be a positive sampling rate in Hz, got {fs!r}.")
-    return float(fs)
 
 
 def _check_signal(acc_m_s2: object) -> tuple[np.ndarray, np.ndarray]:
@@ -210,7 +201,7 @@ def denoise_modwpt(
     -------
     (n,) denoised acceleration, m/s^2, NaN where the input was NaN.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     _check_common(rule, threshold_sigmas, keep_below_hz, noise_sigma_m_s2)
     x, bad = _check_signal(acc_m_s2)
     n = x.size
@@ -245,7 +236,7 @@ def denoise_modwt(
     scaling coefficients ``V_J`` are kept. ``sigma`` defaults to Percival & Walden's
     ``sqrt(2) * MAD(W_1) / 0.6745``. Returns (n,) m/s^2, NaN where the input was NaN.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     _check_common(rule, threshold_sigmas, keep_below_hz, noise_sigma_m_s2)
     x, bad = _check_signal(acc_m_s2)
     n = x.size
@@ -271,7 +262,7 @@ def lowpass_butterworth(
     Hz, below ``fs / 2``. Odd-extension padding at the ends as scipy does by default, shortened
     for short records. NaN handled as in the module notes. Returns (n,) m/s^2.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     if not (isinstance(cutoff_hz, numbers.Real) and math.isfinite(cutoff_hz)):
         raise ValueError(f"cutoff_hz must be a finite frequency in Hz, got {cutoff_hz!r}.")
     if not 0 < cutoff_hz < fs / 2.0:

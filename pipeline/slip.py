@@ -128,6 +128,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from pipeline.checks import finite_number, sampling_rate_hz
 from pipeline.denoise import denoise_modwpt
 from pipeline.units import STANDARD_GRAVITY_M_S2
 from pipeline.wavelets import wavelet_edges
@@ -200,34 +201,8 @@ Denoiser = Callable[..., np.ndarray]
 # Checks and small helpers
 
 
-def _check_fs(fs: object) -> float:
-    if (
-        isinstance(fs, bool)
-        or not isinstance(fs, (int, float))
-        or not (math.isfinite(fs) and fs > 0)
-    ):
-        raise ValueError(f"fs must be a positive sampling rate in Hz, got {fs!r}.")
-    return float(fs)
-
-
-def _check_nonnegative(value: object, name: str) -> float:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not (math.isfinite(value) and value >= 0)
-    ):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
-    return float(value)
-
-
-def _check_mu_k(mu_k: object) -> float:
-    if (
-        isinstance(mu_k, bool)
-        or not isinstance(mu_k, (int, float))
-        or not (math.isfinite(mu_k) and mu_k > 0)
-    ):
-        raise ValueError(f"mu_k must be a positive friction coefficient, got {mu_k!r}.")
-    return float(mu_k)
+def _mu_k(mu_k: object) -> float:
+    return finite_number(mu_k, "mu_k (kinetic friction coefficient)", minimum=0.0)
 
 
 def _check_magnitude(mag_m_s2: object) -> np.ndarray:
@@ -274,7 +249,7 @@ def horizontal_acceleration(
 
     Each of x and y loses its pre-event mean (NaN-aware); see the module notes (seed Eq. 3-16).
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     acc = np.asarray(acc_m_s2, dtype=float)
     if acc.ndim != 2 or acc.shape[1] not in (2, 3):
         raise ValueError(f"acc_m_s2 must have shape (n, 3) or (n, 2), got {acc.shape}.")
@@ -313,7 +288,7 @@ def denoised_magnitude(
     ``pipeline.denoise.denoise_modwpt``) before the magnitude is taken, so noise is removed
     while it is still zero-mean. NaN rows (either axis) are NaN in the result.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     h = np.asarray(horizontal_m_s2, dtype=float)
     if h.ndim == 1:
         h = h[:, np.newaxis]
@@ -444,13 +419,13 @@ def estimate_kcof(
     KcofEstimate; ``mu_k`` = mean of the plateau points / g (seed step 7) when identified, else
     None.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     mag = _check_magnitude(mag_m_s2)
-    th_a = _check_nonnegative(th_a_m_s2, "th_a_m_s2")
-    th_zero = _check_nonnegative(th_zero_m_s3, "th_zero_m_s3")
-    th_d = _check_nonnegative(th_d_s, "th_d_s")
-    min_plateau = _check_nonnegative(min_plateau_s, "min_plateau_s")
-    max_cv = _check_nonnegative(max_level_cv, "max_level_cv")
+    th_a = finite_number(th_a_m_s2, "th_a_m_s2", minimum=0.0, strict=False)
+    th_zero = finite_number(th_zero_m_s3, "th_zero_m_s3", minimum=0.0, strict=False)
+    th_d = finite_number(th_d_s, "th_d_s", minimum=0.0, strict=False)
+    min_plateau = finite_number(min_plateau_s, "min_plateau_s", minimum=0.0, strict=False)
+    max_cv = finite_number(max_level_cv, "max_level_cv", minimum=0.0, strict=False)
     max_gap = max(1, round(th_d * fs))
     params = {
         "th_a_m_s2": th_a,
@@ -547,10 +522,10 @@ def threshold_mask(
     sliding). ``dilation_s`` widens each sliding run by that many seconds on both sides (rounded
     to samples); see the module notes for why the default is 0.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     mag = _check_magnitude(mag_m_s2)
-    mu_k = _check_mu_k(mu_k)
-    factor = _check_nonnegative(threshold_factor, "threshold_factor")
+    mu_k = _mu_k(mu_k)
+    factor = finite_number(threshold_factor, "threshold_factor", minimum=0.0, strict=False)
     if factor == 0:
         raise ValueError("threshold_factor must be > 0 (0 would call every sample sliding).")
     with np.errstate(invalid="ignore"):
@@ -607,12 +582,12 @@ def edge_kcof(
     3-21 with 'db1' and the 0.3 threshold; ``j1`` = 1 is the seed's f_1^2, the component whose
     KCOF matched best in its Fig. 3-6). ``mag_m_s2`` is (n,) m/s^2, NaN where missing.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     mag = _check_magnitude(mag_m_s2)
-    th_a = _check_nonnegative(th_a_m_s2, "th_a_m_s2")
-    th_zero = _check_nonnegative(th_zero_m_s3, "th_zero_m_s3")
-    tol = _check_nonnegative(level_tolerance, "level_tolerance")
-    min_plateau = _check_nonnegative(min_plateau_s, "min_plateau_s")
+    th_a = finite_number(th_a_m_s2, "th_a_m_s2", minimum=0.0, strict=False)
+    th_zero = finite_number(th_zero_m_s3, "th_zero_m_s3", minimum=0.0, strict=False)
+    tol = finite_number(level_tolerance, "level_tolerance", minimum=0.0, strict=False)
+    min_plateau = finite_number(min_plateau_s, "min_plateau_s", minimum=0.0, strict=False)
     if np.isfinite(mag).sum() < 2:
         return EdgeEstimate(None, "fewer than 2 finite samples", [], np.zeros(0, dtype=np.intp))
     edges = np.flatnonzero(wavelet_edges(mag, fs, wavelet=wavelet, j1=j1, threshold=threshold))
@@ -801,7 +776,7 @@ def detect_slip(
     """
     if method not in SLIP_METHODS:
         raise ValueError(f"unknown slip method {method!r}; known: {sorted(SLIP_METHODS)}.")
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     horizontal = horizontal_acceleration(acc_m_s2, fs, pre_event=pre_event)
     valid = np.isfinite(horizontal).all(axis=1)
     n = valid.size

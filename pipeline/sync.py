@@ -46,6 +46,8 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy import signal
 
+from pipeline.checks import sampling_rate_hz
+
 __all__ = [
     "DTW_METHODS",
     "ClockOffsets",
@@ -91,14 +93,6 @@ def _as_record(x: object, name: str, *, min_len: int = 2) -> np.ndarray:
     if np.any(np.isinf(arr)):
         raise ValueError(f"{name} holds infinite samples; mark missing samples with NaN.")
     return arr
-
-
-def _check_fs(fs: float) -> float:
-    if not (
-        isinstance(fs, int | float | np.floating | np.integer) and math.isfinite(fs) and fs > 0
-    ):
-        raise ValueError(f"fs must be a finite sampling rate > 0 Hz, got {fs!r}.")
-    return float(fs)
 
 
 def _weights(x: np.ndarray, weight: object | None, name: str) -> np.ndarray:
@@ -287,7 +281,7 @@ def masked_xcorr(
     record's total are -inf. ``max_lag_s`` defaults to the longest lag with
     any overlap.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     x = _as_record(reference, "reference")
     y = _as_record(record, "record")
     u = _weights(x, reference_weight, "reference_weight")
@@ -375,7 +369,7 @@ def xcorr_lag(
     standard deviation is estimated by a delete-one-segment jackknife (each
     segment a contiguous 1/n_segments of the reference).
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     x = _as_record(reference, "reference")
     y = _as_record(record, "record")
     u = _weights(x, reference_weight, "reference_weight")
@@ -398,7 +392,7 @@ def shift(record: np.ndarray, lag_s: float, *, fs: float, n_out: int | None = No
     ``estimate_clock_offsets``). Linear interpolation; NaN where the shifted
     record has no data. ``n_out`` samples (default: the record's length).
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     x = _as_record(record, "record")
     if not math.isfinite(lag_s):
         raise ValueError(f"lag_s must be finite, got {lag_s}.")
@@ -420,7 +414,7 @@ def stretch(
     the shaking last longer. ``n_out`` samples (default: the stretched length).
     NaN where there is no data.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     x = _as_record(record, "record")
     if not (math.isfinite(factor) and factor > 0):
         raise ValueError(f"factor must be finite and > 0, got {factor}.")
@@ -438,7 +432,7 @@ def shaking_duration(
     ``high`` of its total (the 5-95 % significant duration by default),
     interpolated between samples. Absent samples add nothing.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     x = _as_record(acc_m_s2, "acc_m_s2")
     if not 0.0 <= low < high <= 1.0:
         raise ValueError(f"Need 0 <= low < high <= 1, got low={low}, high={high}.")
@@ -494,7 +488,7 @@ def align_xcorr(
     As the seed notes (Fig. 5-2b), this removes offsets and uniform rate
     errors but not local misalignment; that is what ``dtw`` is for.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     recs = [_as_record(r, f"records[{k}]") for k, r in enumerate(records)]
     n_rec = len(recs)
     if n_rec < 2:
@@ -944,7 +938,7 @@ def estimate_clock_offsets(
     in their offsets, which is what aligning their records needs.
     A phone's clock rate error (tens of ppm) is neglected: a few ms per minute.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     recs = [_as_record(r, f"records[{k}]") for k, r in enumerate(records)]
     n_ph = len(recs)
     if n_ph == 0:

@@ -40,6 +40,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg
 
+from pipeline.checks import sampling_rate_hz
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 SLIDING_SPEED_M_S = 0.01
@@ -198,12 +199,6 @@ class StackedResponse:
 
 # --------------------------------------------------------------------------------------------
 # Input checks
-
-
-def _check_fs(fs: float) -> float:
-    if not isinstance(fs, int | float) or not math.isfinite(fs) or fs <= 0.0:
-        raise ValueError(f"fs must be a positive finite sampling rate in Hz, got {fs!r}.")
-    return float(fs)
 
 
 def _check_base_acc(base_acc_m_s2: object, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -633,7 +628,7 @@ def simulate_ssdfm(
     The block starts moving with the base (zero relative velocity and displacement); if the first
     sample is below the static limit, stuck with the spring already carrying it, else slipping.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     if not isinstance(contact, Contact):
         raise ValueError(f"contact must be a Contact, got {type(contact).__name__}.")
     ax, ay = _check_base_acc(base_acc_m_s2, "base_acc_m_s2")
@@ -726,7 +721,7 @@ def simulate_lugre(
     analytic Jacobian. tests/test_friction.py checks the integrator against scipy's adaptive
     Radau method.
     """
-    fs = _check_fs(fs)
+    fs = sampling_rate_hz(fs)
     if not isinstance(contact, Contact):
         raise ValueError(f"contact must be a Contact, got {type(contact).__name__}.")
     ax, ay = _check_base_acc(base_acc_m_s2, "base_acc_m_s2")
