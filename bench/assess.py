@@ -54,6 +54,7 @@ import numpy as np
 import scipy
 from scipy.signal.windows import tukey
 
+from bench.paths import DEFAULT_GROUND_MOTIONS, REPO, RESULTS_DIR
 from clients.sim import building as building_model
 from clients.sim import scenario as sim_scenario
 from clients.sim.groundmotion import GroundMotion, pad_quiet, read_ground_motion, resample
@@ -63,10 +64,7 @@ from pipeline.baseline import assess_baseline
 from pipeline.io import read_folder
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS
 
-REPO = Path(__file__).resolve().parent.parent
 CACHE_DIR = REPO / "bench" / ".cache" / "assess"
-RESULTS_DIR = REPO / "bench" / "results"
-DEFAULT_GROUND_MOTIONS = REPO.parent / "shared" / "data" / "ground_motions"
 SIM_SOURCES = sorted((REPO / "clients" / "sim").glob("*.py"))
 GENERATOR_VERSION = 1  # bump when this file changes how a scenario is generated
 

@@ -49,6 +49,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from bench.paths import DEFAULT_GROUND_MOTIONS, RESULTS_DIR
 from clients.sim.friction import Contact, simulate_ssdfm
 from clients.sim.groundmotion import (
     GroundMotion,
@@ -60,10 +61,6 @@ from clients.sim.groundmotion import (
 from clients.sim.sensor import SensorErrors, TimingModel, phone_model, record_phone
 from pipeline.denoise import denoise_modwpt, denoise_modwt, lowpass_butterworth
 from pipeline.units import G_TO_M_S2, STANDARD_GRAVITY_M_S2
-
-REPO = Path(__file__).resolve().parent.parent
-RESULTS_DIR = REPO / "bench" / "results"
-DEFAULT_GROUND_MOTIONS = REPO.parent / "shared" / "data" / "ground_motions"
 
 FS_TRUTH = 1000.0
 QUIET_S = 10.0

@@ -37,6 +37,7 @@ import numpy as np
 from scipy import optimize, signal, special
 from scipy.integrate import solve_ivp
 
+from bench.paths import RESULTS_DIR
 from clients.sim.friction import Contact, simulate_lugre, simulate_ssdfm
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
@@ -381,9 +382,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=300, help="number of random cases (300)")
     parser.add_argument("--seed", type=int, default=20190601, help="random seed")
-    parser.add_argument(
-        "--out", type=Path, default=Path(__file__).resolve().parent / "results", help="output dir"
-    )
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="output dir")
     args = parser.parse_args(argv)
     if args.cases < 3:
         raise SystemExit("--cases must be at least 3 for a Weibull fit.")

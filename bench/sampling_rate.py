@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from scipy import integrate, signal
 
+from bench.paths import RESULTS_DIR
 from clients.sim.sensor import phone_model
 
 BASE_FS_HZ = 40_000.0
@@ -43,8 +44,6 @@ CUTOFFS_HZ = (50.0, 100.0, 200.0)
 FILTER_ORDER = 4
 MC_RATES_HZ = (50, 80, 100, 125, 160, 200, 250, 400, 500, 800, 1000, 1250, 1600, 2000)
 """Monte-Carlo sampling rates: log-spaced from 50 to 2000 Hz, each dividing 40 kHz."""
-
-RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
 def double_trapezoid_weights(n: int, dt_s: float) -> np.ndarray:

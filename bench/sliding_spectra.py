@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
+from bench.paths import DEFAULT_GROUND_MOTIONS, RESULTS_DIR
 from clients.sim.building import ShearBuilding, shear_building, simulate_building
 from clients.sim.fragility import FragilityFit, fit_lognormal_fragility
 from clients.sim.friction import Contact, simulate_ssdfm
@@ -64,9 +65,6 @@ from clients.sim.groundmotion import (
 )
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
-REPO = Path(__file__).resolve().parent.parent
-RESULTS_DIR = REPO / "bench" / "results"
-DEFAULT_GROUND_MOTIONS = REPO.parent / "shared" / "data" / "ground_motions"
 RECORD_SET = "p695_far_field"
 
 FIRST_PERIOD_S = 1.67

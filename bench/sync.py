@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import time
-from pathlib import Path
 
 import matplotlib
 
@@ -27,13 +26,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy import signal
 
+from bench.paths import DEFAULT_GROUND_MOTIONS, RESULTS_DIR
 from clients.sim.building import shear_building, simulate_building
 from clients.sim.groundmotion import stochastic_ground_motion
 from clients.sim.sensor import ClockErrors, TimingModel, phone_model, record_phone
 from pipeline import sync
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
-RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = sync.DTW_METHODS
 
 
@@ -138,7 +137,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--ground-motions",
-        default=str(Path(__file__).resolve().parent.parent.parent / "shared/data/ground_motions"),
+        default=str(DEFAULT_GROUND_MOTIONS),
         help="PEER records (unused: this bench uses stochastic motions)",
     )
     parser.add_argument("--seeds", type=int, default=4)
@@ -199,8 +198,8 @@ def main(argv=None) -> None:
             "",
         ]
     table = "\n".join(lines)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "sync.md").write_text(table, encoding="utf-8")
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    (RESULTS_DIR / "sync.md").write_text(table, encoding="utf-8")
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for m in METHODS:
@@ -223,7 +222,7 @@ def main(argv=None) -> None:
     axes[2].set_ylabel("MDTW timing error, ms")
     axes[2].set_title("MDTW path vs true instants (seed 1)")
     fig.tight_layout()
-    fig.savefig(RESULTS / "sync.png", dpi=110)
+    fig.savefig(RESULTS_DIR / "sync.png", dpi=110)
     print(table)
 
 
