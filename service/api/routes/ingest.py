@@ -1,0 +1,176 @@
+"""``/v1/ingest``: chunks and pre-event noise from registered phones (bearer token).
+
+Both endpoints read JSON (``application/json``) or binary frames
+(``application/vnd.quaketag.frames``), the wire format of :mod:`service.wire`.
+A request is checked whole before anything is stored: one bad chunk (NaN,
+stamps not increasing, lengths that do not match, too many samples, stamps
+out of range, another device's id) refuses the request with a 4xx and
+stores nothing. Chunks that pass are stored once per ``(device_id, seq)``
+and committed before the answer; the answer says which were new, which
+were identical resends, and which conflicted with a stored payload.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Request
+
+from service import wire
+from service.api.deps import BodyDep, DeviceDep, NowNsDep, SessionDep, SettingsDep
+from service.api.schemas import IngestResult, NoiseResult, RejectedSeq
+from service.errors import Forbidden, UnsupportedMediaType, WireError
+from service.settings import Settings
+from service.store import repository
+from service.store.models import Device
+from service.wire import Frame, FrameKind
+
+router = APIRouter(prefix="/v1/ingest", tags=["ingest"])
+
+JSON_MEDIA_TYPE = "application/json"
+
+
+def _body_doc(json_schema: str, binary: str) -> dict:
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                JSON_MEDIA_TYPE: {"schema": {"$ref": f"#/components/schemas/{json_schema}"}},
+                wire.MEDIA_TYPE: {
+                    "schema": {"type": "string", "format": "binary", "description": binary}
+                },
+            },
+        }
+    }
+
+
+_ERRORS = {
+    400: {"description": "body is not JSON / not frames"},
+    401: {"description": "no device token, or an unknown one"},
+    403: {"description": "data of another device than the token's"},
+    413: {"description": "body over max_request_bytes"},
+    415: {"description": "Content-Type neither JSON nor frames"},
+    422: {"description": "a rule broken: NaN, lengths, stamps, limits (code names it)"},
+}
+
+
+def _media_type(content_type: str | None) -> str:
+    media = (content_type or "").split(";", 1)[0].strip().lower()
+    if media not in (JSON_MEDIA_TYPE, wire.MEDIA_TYPE):
+        raise UnsupportedMediaType(
+            f"Content-Type {content_type!r} is not {JSON_MEDIA_TYPE} or {wire.MEDIA_TYPE}"
+        )
+    return media
+
+
+def _check_frames(
+    frames: Sequence[Frame], kind: FrameKind, device: Device, settings: Settings, now_ns: int
+) -> None:
+    for frame in frames:
+        if frame.kind is not kind:
+            raise WireError(
+                f"frame seq {frame.seq} is a {frame.kind.name.lower()}; "
+                f"this endpoint takes {kind.name.lower()} frames",
+                code="bad_kind",
+            )
+        if frame.device_id != device.device_id:
+            raise Forbidden(
+                f"data names device {frame.device_id!r}; the token is for {device.device_id!r}",
+                code="device_mismatch",
+            )
+    wire.check_stamp_range(
+        frames,
+        now_ns=now_ns,
+        max_future_skew_s=settings.max_future_skew_s,
+        max_past_age_s=settings.max_past_age_s,
+    )
+
+
+def _notify(request: Request, device: Device, frames: Sequence[Frame]) -> None:
+    if frames:
+        request.app.state.notify_ingest(device, frames)
+
+
+@router.post(
+    "/chunks",
+    response_model=IngestResult,
+    summary="A batch of chunks of one device (JSON or binary frames)",
+    description=(
+        "All chunks must belong to the token's device. Idempotent by `(device_id, seq)`; "
+        "out-of-order seqs are accepted. Every chunk is committed before the answer.\n\n"
+        "Wire format:\n\n" + (wire.__doc__ or "")
+    ),
+    openapi_extra=_body_doc("ChunkBatchJSON", "concatenated chunk frames (kind 1)"),
+    responses=_ERRORS,
+)
+def ingest_chunks(
+    request: Request,
+    device: DeviceDep,
+    body: BodyDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    now_ns: NowNsDep,
+    content_type: Annotated[str | None, Header(include_in_schema=False)] = None,
+) -> IngestResult:
+    if _media_type(content_type) == JSON_MEDIA_TYPE:
+        frames = wire.decode_json_chunks(
+            body,
+            max_samples=settings.max_samples_per_chunk,
+            max_frames=settings.max_chunks_per_request,
+        )
+    else:
+        frames = wire.decode_frames(
+            body,
+            max_samples=settings.max_samples_per_chunk,
+            max_frames=settings.max_chunks_per_request,
+        )
+    _check_frames(frames, FrameKind.CHUNK, device, settings, now_ns)
+    report = repository.store_chunks(session, device.device_id, frames)
+    _notify(request, device, report.accepted_frames)
+    return IngestResult(
+        device_id=device.device_id,
+        accepted=report.accepted,
+        duplicate=report.duplicate,
+        rejected=[RejectedSeq(seq=r.seq, reason=r.reason) for r in report.rejected],
+    )
+
+
+@router.post(
+    "/noise",
+    response_model=NoiseResult,
+    status_code=201,
+    summary="A pre-event stationary noise window of one device (JSON or one binary frame)",
+    description=(
+        "The raw window of the phone lying still before any shaking (seed §5.2.1); the "
+        "service keeps it with per-axis mean and standard deviation. A newer window "
+        "replaces an older one as the device's profile.\n\nWire format: see "
+        "`POST /v1/ingest/chunks`; here one frame of kind 2."
+    ),
+    openapi_extra=_body_doc("NoiseJSON", "one noise frame (kind 2)"),
+    responses=_ERRORS,
+)
+def ingest_noise(
+    request: Request,
+    device: DeviceDep,
+    body: BodyDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    now_ns: NowNsDep,
+    content_type: Annotated[str | None, Header(include_in_schema=False)] = None,
+) -> NoiseResult:
+    if _media_type(content_type) == JSON_MEDIA_TYPE:
+        frame = wire.decode_json_noise(body, max_samples=settings.max_noise_samples)
+    else:
+        frame = wire.decode_frame(body, max_samples=settings.max_noise_samples)
+    _check_frames([frame], FrameKind.NOISE, device, settings, now_ns)
+    profile = repository.store_noise(session, device.device_id, frame)
+    _notify(request, device, [frame])
+    return NoiseResult(
+        device_id=device.device_id,
+        noise_profile_id=profile.id,
+        n_samples=profile.n_samples,
+        fs_hz=profile.fs_hz,
+        mean_m_s2=(profile.mean_x_m_s2, profile.mean_y_m_s2, profile.mean_z_m_s2),
+        std_m_s2=(profile.std_x_m_s2, profile.std_y_m_s2, profile.std_z_m_s2),
+    )

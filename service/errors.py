@@ -1,0 +1,196 @@
+"""The service's exceptions and, in one place, their HTTP status codes.
+
+Every error the service raises on purpose is a :class:`ServiceError`; its
+class fixes the HTTP status and a default machine-readable ``code``. The
+responses are always JSON ``{"detail": ..., "code": ...}`` (CONTRACT §5:
+``detail`` with a 4xx status for the caller's fault, never a 500 for bad
+input). :func:`install_exception_handlers` maps these, FastAPI's request
+validation errors, pydantic validation errors raised in handlers, database
+outages (503) and bugs (500, logged) to such responses; the same classes
+serve the zenoh transport, which logs and counts them instead.
+
+Bad input is also a ``ValueError`` (:class:`InvalidInput` and its children
+subclass it), as in the rest of quaketag.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    """Base class: an HTTP status, a ``code`` and a ``detail`` (a sentence, or a list)."""
+
+    status_code = 500
+    code = "internal_error"
+
+    def __init__(
+        self,
+        detail: str | list[Any],
+        *,
+        code: str | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail if isinstance(detail, str) else str(detail))
+        self.detail = detail
+        if code is not None:
+            self.code = code
+        self.headers = dict(headers or {})
+
+    def body(self) -> dict[str, Any]:
+        """The JSON body of the HTTP response."""
+        return {"detail": self.detail, "code": self.code}
+
+
+class BadRequest(ServiceError):
+    """400: the request cannot be parsed (malformed JSON or binary frames)."""
+
+    status_code = 400
+    code = "bad_request"
+
+
+class InvalidInput(ServiceError, ValueError):
+    """422: the request parses but its content breaks a rule (NaN, lengths, ranges)."""
+
+    status_code = 422
+    code = "invalid_input"
+
+
+class Unauthorized(ServiceError):
+    """401: no credentials, or credentials nobody issued."""
+
+    status_code = 401
+    code = "unauthorized"
+
+    def __init__(self, detail: str, *, scheme: str = "Bearer", code: str | None = None) -> None:
+        super().__init__(detail, code=code, headers={"WWW-Authenticate": scheme})
+
+
+class Forbidden(ServiceError):
+    """403: valid credentials that do not cover this resource (another device's data)."""
+
+    status_code = 403
+    code = "forbidden"
+
+
+class NotFound(ServiceError):
+    """404: the resource does not exist."""
+
+    status_code = 404
+    code = "not_found"
+
+
+class Conflict(ServiceError):
+    """409: the request contradicts what is stored (a different doc for an existing id)."""
+
+    status_code = 409
+    code = "conflict"
+
+
+class PayloadTooLarge(ServiceError):
+    """413: the request body is over ``max_request_bytes``."""
+
+    status_code = 413
+    code = "body_too_large"
+
+
+class UnsupportedMediaType(ServiceError):
+    """415: a Content-Type the endpoint does not read."""
+
+    status_code = 415
+    code = "unsupported_media_type"
+
+
+class WireError(InvalidInput):
+    """422: a chunk or noise message breaks the wire format's rules (:mod:`service.wire`).
+
+    ``code`` names the rule: ``non_finite_sample``, ``axis_length_mismatch``,
+    ``stamps_not_increasing``, ``too_many_samples``, ``timestamp_out_of_range``, ...
+    """
+
+    code = "invalid_frame"
+
+
+class WireFormatError(WireError):
+    """400: bytes that are not a frame at all (bad magic, truncated, invalid JSON)."""
+
+    status_code = 400
+    code = "malformed_frame"
+
+
+class ServiceUnavailable(ServiceError):
+    """503: the database (or another dependency) is down; retry later."""
+
+    status_code = 503
+    code = "unavailable"
+
+
+def validation_details(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """pydantic errors reduced to JSON-safe ``{loc, msg, type}``.
+
+    The rejected ``input`` is dropped on purpose: it may be NaN (not JSON) or a
+    megabyte of samples.
+    """
+    return [
+        {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
+        for e in errors
+    ]
+
+
+def install_exception_handlers(app: FastAPI) -> None:
+    """Map every error to a JSON response with ``detail`` (the one place that does)."""
+    import pydantic
+    from fastapi.exceptions import RequestValidationError
+    from fastapi.responses import JSONResponse
+    from sqlalchemy.exc import OperationalError
+    from starlette.exceptions import HTTPException as StarletteHTTPException
+
+    async def service_error(_request, exc: ServiceError) -> JSONResponse:
+        if exc.status_code >= 500:
+            log.warning("%s: %s", type(exc).__name__, exc.detail)
+        return JSONResponse(exc.body(), status_code=exc.status_code, headers=exc.headers)
+
+    async def request_validation(_request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": validation_details(list(exc.errors())), "code": "invalid_input"},
+            status_code=422,
+        )
+
+    async def pydantic_validation(_request, exc: pydantic.ValidationError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": validation_details(exc.errors()), "code": "invalid_input"},
+            status_code=422,
+        )
+
+    async def http_exception(_request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse(
+            {"detail": exc.detail, "code": f"http_{exc.status_code}"},
+            status_code=exc.status_code,
+            headers=getattr(exc, "headers", None),
+        )
+
+    async def database_down(_request, exc: OperationalError) -> JSONResponse:
+        log.warning("database error: %s", exc)
+        body = ServiceUnavailable("the database is unavailable; retry later").body()
+        return JSONResponse(body, status_code=503, headers={"Retry-After": "5"})
+
+    async def unexpected(_request, exc: Exception) -> JSONResponse:
+        # a bug, not the caller's fault: logged with its traceback, answered in JSON
+        log.error("unhandled %s", type(exc).__name__, exc_info=exc)
+        return JSONResponse(
+            {"detail": "internal server error", "code": "internal_error"}, status_code=500
+        )
+
+    app.add_exception_handler(ServiceError, service_error)
+    app.add_exception_handler(RequestValidationError, request_validation)
+    app.add_exception_handler(pydantic.ValidationError, pydantic_validation)
+    app.add_exception_handler(StarletteHTTPException, http_exception)
+    app.add_exception_handler(OperationalError, database_down)
+    app.add_exception_handler(Exception, unexpected)

@@ -1,0 +1,618 @@
+"""Store operations: everything the API, the transports and the workers read and write.
+
+Each write function is one transaction: it commits on success and rolls back
+on error, so a caller that got a return value knows the data is durable
+(the HTTP ingest answers 2xx only after :func:`store_chunks` returned).
+Read functions never commit. Problems the caller caused raise the
+:mod:`service.errors` classes (``NotFound``, ``Conflict``, ``InvalidInput``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import secrets
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, func, select, text
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from pipeline import contract
+from pipeline.tagging import TAGS
+from service.errors import Conflict, Forbidden, InvalidInput, NotFound, ServiceUnavailable
+from service.store.models import (
+    EVENT_STATUSES,
+    Assessment,
+    Building,
+    Chunk,
+    Device,
+    Event,
+    NoiseProfile,
+    utc_now,
+)
+from service.wire import Frame, FrameKind, WireError
+
+TOKEN_BYTES = 32
+"""Entropy of a device token (``secrets.token_urlsafe(32)``: 43 characters)."""
+
+
+def hash_token(token: str) -> str:
+    """SHA-256 hex of a device token: what the store keeps instead of the token."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def ping(session: Session) -> None:
+    """Raise unless the database answers a trivial query."""
+    session.execute(text("SELECT 1"))
+
+
+# --------------------------------------------------------------------------- buildings
+
+
+def get_building(session: Session, building_id: str) -> Building | None:
+    return session.get(Building, building_id)
+
+
+def register_building(session: Session, doc: dict[str, Any]) -> tuple[Building, bool]:
+    """Store a CONTRACT §2 document; ``(building, created)``.
+
+    The same document again is a no-op (``created`` False); a different
+    document for a stored ``building_id`` raises :class:`Conflict`, as a
+    building's stories do not change under its stored assessments.
+    """
+    report = contract.validate_building(doc, "building")
+    if not report.ok:
+        raise InvalidInput("; ".join(report.problems), code="invalid_building")
+    building_id = doc["building_id"]
+    for _ in range(2):
+        existing = session.get(Building, building_id)
+        if existing is not None:
+            if existing.doc != doc:
+                raise Conflict(
+                    f"building {building_id!r} is registered with a different document; "
+                    "a changed building needs a new building_id",
+                    code="building_conflict",
+                )
+            return existing, False
+        building = Building(
+            building_id=building_id,
+            name=doc.get("name"),
+            structure_type=doc["structure_type"],
+            n_stories=len(doc["story_heights_m"]),
+            doc=_json_safe(doc),
+        )
+        session.add(building)
+        try:
+            session.commit()
+        except IntegrityError:  # registered concurrently: compare with that one
+            session.rollback()
+            continue
+        return building, True
+    raise ServiceUnavailable(f"building {building_id!r} is being registered concurrently")
+
+
+def list_buildings(
+    session: Session, *, tag: str | None = None
+) -> list[tuple[Building, Assessment | None]]:
+    """Every building with its latest assessment (``None`` if never assessed), by id.
+
+    ``tag`` keeps the buildings whose latest assessment has that tag.
+    """
+    latest = latest_assessments(session)
+    rows = session.scalars(select(Building).order_by(Building.building_id)).all()
+    out = [(b, latest.get(b.building_id)) for b in rows]
+    if tag is not None:
+        out = [(b, a) for b, a in out if a is not None and a.tag == tag]
+    return out
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def register_device(session: Session, doc: dict[str, Any]) -> tuple[Device, str, bool]:
+    """Register a phone (CONTRACT §1 metadata); ``(device, token, created)``.
+
+    The building must be registered and the floor inside it. Registering an
+    existing ``device_id`` again updates its metadata and rotates its token:
+    the old token stops working. The token is returned here only.
+    """
+    building_id = doc.get("building_id") if isinstance(doc, dict) else None
+    building = session.get(Building, building_id) if isinstance(building_id, str) else None
+    report = contract.validate_metadata(
+        doc,
+        "device",
+        n_stories=None if building is None else building.n_stories,
+        building_id=None if building is None else building.building_id,
+    )
+    if not report.ok:
+        raise InvalidInput("; ".join(report.problems), code="invalid_device")
+    if building is None:
+        raise NotFound(
+            f"building {building_id!r} is not registered; POST /v1/buildings first",
+            code="unknown_building",
+        )
+    token = secrets.token_urlsafe(TOKEN_BYTES)
+    now = utc_now()
+    device = session.get(Device, doc["device_id"])
+    created = device is None
+    if device is None:
+        device = Device(device_id=doc["device_id"], created_at=now)
+        session.add(device)
+    device.building_id = building.building_id
+    device.floor = int(doc["floor"])
+    device.model = doc["model"]
+    device.nominal_rate_hz = float(doc["nominal_rate_hz"])
+    device.doc = _json_safe(doc)
+    device.token_hash = hash_token(token)
+    device.token_issued_at = now
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        raise Conflict(
+            f"device {doc['device_id']!r} is being registered concurrently; retry",
+            code="device_conflict",
+        ) from None
+    return device, token, created
+
+
+def get_device(session: Session, device_id: str) -> Device | None:
+    return session.get(Device, device_id)
+
+
+def device_for_token(session: Session, token: str) -> Device | None:
+    """The device a token was issued to, or ``None`` (unknown or rotated)."""
+    return session.scalars(select(Device).where(Device.token_hash == hash_token(token))).first()
+
+
+def devices_of_building(session: Session, building_id: str) -> list[Device]:
+    """The building's devices by floor, then id."""
+    return list(
+        session.scalars(
+            select(Device)
+            .where(Device.building_id == building_id)
+            .order_by(Device.floor, Device.device_id)
+        )
+    )
+
+
+# --------------------------------------------------------------------------- ingest
+
+
+@dataclass(frozen=True)
+class RejectedChunk:
+    seq: int
+    reason: str
+
+
+@dataclass
+class IngestReport:
+    """What :func:`store_chunks` did with each chunk of one request."""
+
+    device_id: str
+    accepted: list[int] = field(default_factory=list)
+    duplicate: list[int] = field(default_factory=list)
+    rejected: list[RejectedChunk] = field(default_factory=list)
+    accepted_frames: list[Frame] = field(default_factory=list, repr=False)
+
+
+def store_chunks(
+    session: Session,
+    device_id: str,
+    frames: Sequence[Frame],
+    *,
+    received_at: datetime | None = None,
+    attempts: int = 3,
+) -> IngestReport:
+    """Store a device's chunks once each, keyed by ``(device_id, seq)``; commits.
+
+    A chunk whose seq is stored with the same payload is a *duplicate*
+    (acknowledged, not stored again); with a different payload it is
+    *rejected* and reported, never overwritten. Order does not matter: a
+    late seq is stored like any other. Every frame must be a chunk of
+    ``device_id``. A concurrent insert of the same seq is resolved by
+    retrying the classification.
+    """
+    for frame in frames:
+        if frame.kind is not FrameKind.CHUNK:
+            raise WireError(f"frame {frame.seq} is a {frame.kind.name.lower()}, not a chunk")
+        if frame.device_id != device_id:
+            raise Forbidden(
+                f"chunk {frame.seq} names device {frame.device_id!r}; "
+                f"the token is for {device_id!r}",
+                code="device_mismatch",
+            )
+    received_at = received_at or utc_now()
+    for attempt in range(attempts):
+        try:
+            return _store_chunks_once(session, device_id, frames, received_at)
+        except IntegrityError:
+            session.rollback()
+            if attempt == attempts - 1:
+                raise ServiceUnavailable(
+                    f"chunks of {device_id!r} are being stored concurrently; retry"
+                ) from None
+    raise AssertionError("unreachable")
+
+
+def _store_chunks_once(
+    session: Session, device_id: str, frames: Sequence[Frame], received_at: datetime
+) -> IngestReport:
+    seqs = sorted({f.seq for f in frames})
+    rows = session.execute(
+        select(Chunk.seq, Chunk.payload_sha256).where(
+            Chunk.device_id == device_id, Chunk.seq.in_(seqs)
+        )
+    )
+    stored: dict[int, str] = {seq: digest for seq, digest in rows}
+    report = IngestReport(device_id=device_id)
+    for frame in frames:
+        digest = frame.payload_sha256()
+        known = stored.get(frame.seq)
+        if known == digest:
+            report.duplicate.append(frame.seq)
+        elif known is not None:
+            report.rejected.append(
+                RejectedChunk(
+                    frame.seq, f"seq {frame.seq} is stored with a different payload (kept)"
+                )
+            )
+        else:
+            session.add(
+                Chunk(
+                    device_id=device_id,
+                    seq=frame.seq,
+                    t_first_ns=frame.t_first_ns,
+                    t_last_ns=frame.t_last_ns,
+                    n_samples=frame.n,
+                    payload_sha256=digest,
+                    payload=frame.payload(),
+                    received_at=received_at,
+                )
+            )
+            stored[frame.seq] = digest
+            report.accepted.append(frame.seq)
+            report.accepted_frames.append(frame)
+    session.commit()
+    return report
+
+
+def store_noise(
+    session: Session, device_id: str, frame: Frame, *, received_at: datetime | None = None
+) -> NoiseProfile:
+    """Store a device's pre-event noise window with its per-axis statistics; commits."""
+    if frame.kind is not FrameKind.NOISE:
+        raise WireError(f"frame {frame.seq} is a {frame.kind.name.lower()}, not a noise window")
+    if frame.device_id != device_id:
+        raise Forbidden(
+            f"noise names device {frame.device_id!r}; the token is for {device_id!r}",
+            code="device_mismatch",
+        )
+    if frame.n < 2:
+        raise WireError(
+            f"a noise window needs at least 2 samples, got {frame.n}", code="noise_too_short"
+        )
+    acc = frame.acc_m_s2.astype(np.float64)
+    mean = acc.mean(axis=0)
+    std = acc.std(axis=0, ddof=1)
+    span_s = (frame.t_last_ns - frame.t_first_ns) / 1e9
+    profile = NoiseProfile(
+        device_id=device_id,
+        received_at=received_at or utc_now(),
+        t_first_ns=frame.t_first_ns,
+        t_last_ns=frame.t_last_ns,
+        n_samples=frame.n,
+        fs_hz=(frame.n - 1) / span_s,
+        mean_x_m_s2=float(mean[0]),
+        mean_y_m_s2=float(mean[1]),
+        mean_z_m_s2=float(mean[2]),
+        std_x_m_s2=float(std[0]),
+        std_y_m_s2=float(std[1]),
+        std_z_m_s2=float(std[2]),
+        payload=frame.payload(),
+    )
+    session.add(profile)
+    session.commit()
+    return profile
+
+
+def latest_noise_profile(session: Session, device_id: str) -> NoiseProfile | None:
+    """The device's most recently received noise window, or ``None``."""
+    return session.scalars(
+        select(NoiseProfile)
+        .where(NoiseProfile.device_id == device_id)
+        .order_by(NoiseProfile.received_at.desc(), NoiseProfile.id.desc())
+        .limit(1)
+    ).first()
+
+
+def chunks_in_range(
+    session: Session,
+    device_id: str,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
+) -> list[Chunk]:
+    """A device's chunks overlapping ``[start_ns, end_ns]`` (either open), in seq order.
+
+    Seq order is the phone's write order: with a clock that stepped back,
+    a later chunk can start before an earlier one ends, and concatenating by
+    seq reproduces the recording row for row (CONTRACT §1). Decode each
+    payload with :func:`service.wire.decode_payload`.
+    """
+    query = select(Chunk).where(Chunk.device_id == device_id)
+    if end_ns is not None:
+        query = query.where(Chunk.t_first_ns <= end_ns)
+    if start_ns is not None:
+        query = query.where(Chunk.t_last_ns >= start_ns)
+    return list(session.scalars(query.order_by(Chunk.seq)))
+
+
+def stored_seqs(session: Session, device_id: str) -> list[int]:
+    """Every stored seq of a device, ascending (for gap reports and resume)."""
+    return list(
+        session.scalars(select(Chunk.seq).where(Chunk.device_id == device_id).order_by(Chunk.seq))
+    )
+
+
+def delete_chunks_before(
+    session: Session, t_last_before_ns: int, *, device_id: str | None = None
+) -> int:
+    """Expire chunks whose last stamp is before ``t_last_before_ns``; commits; count deleted."""
+    query = delete(Chunk).where(Chunk.t_last_ns < t_last_before_ns)
+    if device_id is not None:
+        query = query.where(Chunk.device_id == device_id)
+    result = session.execute(query)
+    session.commit()
+    return int(result.rowcount or 0)
+
+
+# --------------------------------------------------------------------------- events, assessments
+
+
+def open_event(
+    session: Session,
+    building_id: str,
+    start_time: datetime,
+    *,
+    end_time: datetime | None = None,
+    status: str = "open",
+    detected_at: datetime | None = None,
+) -> Event:
+    """Record a detected event of a building; commits."""
+    _check_status(status)
+    if session.get(Building, building_id) is None:
+        raise NotFound(f"building {building_id!r} is not registered", code="unknown_building")
+    now = utc_now()
+    event = Event(
+        building_id=building_id,
+        start_time=start_time,
+        end_time=end_time,
+        status=status,
+        detected_at=detected_at or now,
+        updated_at=now,
+    )
+    session.add(event)
+    session.commit()
+    return event
+
+
+def update_event(
+    session: Session,
+    event_id: int,
+    *,
+    end_time: datetime | None = None,
+    status: str | None = None,
+) -> Event:
+    """Set an event's end and/or status; commits."""
+    event = session.get(Event, event_id)
+    if event is None:
+        raise NotFound(f"event {event_id} does not exist", code="unknown_event")
+    if status is not None:
+        _check_status(status)
+        event.status = status
+    if end_time is not None:
+        event.end_time = end_time
+    event.updated_at = utc_now()
+    session.commit()
+    return event
+
+
+def _check_status(status: str) -> None:
+    if status not in EVENT_STATUSES:
+        raise ValueError(f"event status {status!r} is not one of {EVENT_STATUSES}")
+
+
+def save_assessment(
+    session: Session,
+    building_id: str,
+    result: dict[str, Any],
+    *,
+    event_id: int | None = None,
+    created_at: datetime | None = None,
+) -> tuple[Event, Assessment]:
+    """Store one assessment (CONTRACT §3, plus ``provenance``) and its event in ONE transaction.
+
+    ``result`` is what :func:`pipeline.chain.assess` returns; its
+    ``provenance`` (effective config included) goes to its own column. With
+    ``event_id`` the assessment joins that event (a re-assessment after late
+    data, or the detector's event), which becomes ``assessed``; without it
+    a new event is made from ``result["event"]``. Non-finite floats are
+    stored as null (JSON has no NaN).
+    """
+    if result.get("building_id") != building_id:
+        raise ValueError(
+            f"result is for building {result.get('building_id')!r}, not {building_id!r}"
+        )
+    tag = result.get("tag")
+    if tag not in TAGS:
+        raise ValueError(f"result tag {tag!r} is not one of {TAGS}")
+    max_peak = result.get("max_peak_idr")
+    if max_peak is not None and not (math.isfinite(max_peak) and max_peak >= 0):
+        raise ValueError(f"result max_peak_idr {max_peak!r} is not a non-negative number")
+    now = created_at or utc_now()
+    try:
+        if event_id is None:
+            window = result.get("event") or {}
+            if not window.get("start"):
+                raise ValueError("result has no event start and no event_id was given")
+            event = Event(
+                building_id=building_id,
+                start_time=parse_iso_utc(window["start"]),
+                end_time=parse_iso_utc(window["end"]) if window.get("end") else None,
+                status="assessed",
+                detected_at=now,
+                updated_at=now,
+            )
+            session.add(event)
+            session.flush()
+        else:
+            event = session.get(Event, event_id)
+            if event is None or event.building_id != building_id:
+                raise NotFound(
+                    f"event {event_id} of building {building_id!r} does not exist",
+                    code="unknown_event",
+                )
+            event.status = "assessed"
+            event.updated_at = now
+        doc = {k: v for k, v in result.items() if k != "provenance"}
+        assessment = Assessment(
+            building_id=building_id,
+            event_id=event.id,
+            created_at=now,
+            tag=tag,
+            max_peak_idr=None if max_peak is None else float(max_peak),
+            result=_json_safe(doc),
+            provenance=_json_safe(result.get("provenance") or {}),
+        )
+        session.add(assessment)
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    return event, assessment
+
+
+def _latest_ranked():
+    """Assessments ranked per building: 1 = latest event, newest assessment of it."""
+    return (
+        select(
+            Assessment.id.label("assessment_id"),
+            func.row_number()
+            .over(
+                partition_by=Assessment.building_id,
+                order_by=(Event.start_time.desc(), Assessment.id.desc()),
+            )
+            .label("rank"),
+        )
+        .join(Event, Event.id == Assessment.event_id)
+        .subquery()
+    )
+
+
+def latest_assessments(session: Session) -> dict[str, Assessment]:
+    """Per building, the newest assessment of its latest event."""
+    ranked = _latest_ranked()
+    rows = session.scalars(
+        select(Assessment)
+        .join(ranked, ranked.c.assessment_id == Assessment.id)
+        .where(ranked.c.rank == 1)
+    )
+    return {a.building_id: a for a in rows}
+
+
+def latest_assessment(session: Session, building_id: str) -> Assessment | None:
+    """The newest assessment of the building's latest event (CONTRACT §5), or ``None``."""
+    return session.scalars(
+        select(Assessment)
+        .join(Event, Event.id == Assessment.event_id)
+        .where(Assessment.building_id == building_id)
+        .order_by(Event.start_time.desc(), Assessment.id.desc())
+        .limit(1)
+    ).first()
+
+
+def assessments_of_building(
+    session: Session,
+    building_id: str,
+    *,
+    starttime: datetime | None = None,
+    endtime: datetime | None = None,
+    limit: int = 100,
+) -> list[Assessment]:
+    """A building's assessments, newest first (latest event first, then newest run).
+
+    ``starttime``/``endtime`` keep assessments of events that started in
+    ``[starttime, endtime]`` (FDSN event-service semantics).
+    """
+    query = (
+        select(Assessment)
+        .join(Event, Event.id == Assessment.event_id)
+        .where(Assessment.building_id == building_id)
+    )
+    query = _time_filter(query, starttime, endtime)
+    return list(
+        session.scalars(query.order_by(Event.start_time.desc(), Assessment.id.desc()).limit(limit))
+    )
+
+
+def list_events(
+    session: Session,
+    *,
+    starttime: datetime | None = None,
+    endtime: datetime | None = None,
+    building_id: str | None = None,
+    limit: int = 100,
+) -> list[Event]:
+    """Events that started in ``[starttime, endtime]``, latest first."""
+    query = select(Event)
+    if building_id is not None:
+        query = query.where(Event.building_id == building_id)
+    query = _time_filter(query, starttime, endtime)
+    return list(
+        session.scalars(query.order_by(Event.start_time.desc(), Event.id.desc()).limit(limit))
+    )
+
+
+def _time_filter(query, starttime: datetime | None, endtime: datetime | None):
+    if starttime is not None:
+        query = query.where(Event.start_time >= starttime)
+    if endtime is not None:
+        query = query.where(Event.start_time <= endtime)
+    return query
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def parse_iso_utc(stamp: str) -> datetime:
+    """``2027-01-01T00:00:30.000Z`` (CONTRACT §3) to an aware UTC datetime."""
+    try:
+        value = datetime.fromisoformat(stamp.replace("Z", "+00:00"))
+    except (AttributeError, ValueError):
+        raise ValueError(f"time {stamp!r} is not ISO-8601") from None
+    if value.tzinfo is None:
+        raise ValueError(f"time {stamp!r} has no zone; CONTRACT times end in Z")
+    return value.astimezone(UTC)
+
+
+def _json_safe(value: Any) -> Any:
+    """Plain JSON: numpy scalars to Python, tuples to lists, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    return value
