@@ -1,0 +1,1 @@
+"""Learned stick/slip classification (seed Ch. 4): data, features, classifiers, the LSTM."""
