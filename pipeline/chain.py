@@ -7,8 +7,10 @@ buildings, run in this order on every building:
               the grid rate (gaps longer than two of its own periods, or two
               grid periods for a phone faster than the grid, stay missing);
 ``denoise``   MODWPT shrinkage of x and y with the phone's pre-event noise (step 1);
-``slip``      per-phone slip mask (step 3; needs no common clock, so it runs
-              before the synchronisation, which then ignores sliding samples);
+``slip``      per-phone slip mask (step 3): the shipped LSTM of seed §4.3.7
+              (:mod:`pipeline.sliplearn.lstm`) by default, all phones in one batch;
+              it needs no common clock, so it runs before the synchronisation,
+              which then ignores sliding samples;
 ``sync``      clock offset of every phone to one building time base (step 2);
 ``consensus`` drop samples where a phone disagrees with its floor mates
               (:mod:`pipeline.consensus`: slips the detector missed);
@@ -44,14 +46,14 @@ from pipeline.denoise import denoise_modwpt
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2  # 2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
     "stamps": {"grid_fs_hz": 200.0, "max_gap_periods": 2.0},
     "pre_event": {"start_s": 0.5, "end_s": 9.5},
     "denoise": {"method": "modwpt", "wavelet": "db4", "level": 4},
-    "slip": {"method": "kcof", "fusion_dilation_s": 0.015},
+    "slip": {"method": "lstm", "fusion_dilation_s": 0.015},
     "sync": {"max_offset_s": 2.0, "floor_band_top_hz": 1.5, "ntp_sd_s": 0.02},
     "consensus": {
         "k_sigma": consensus.K_SIGMA,
@@ -118,6 +120,7 @@ class _Phone:
     own: resample.UniformRecord | None = None
     pre_mean: np.ndarray | None = None  # (3,) pre-event mean, m/s^2
     noise_sigma: np.ndarray | None = None  # (3,) pre-event sigma, m/s^2
+    slip_input: slip.SlipInput | None = None
     slip: slip.SlipResult | None = None
     offset_s: float = 0.0
     offset_sd_s: float = 0.0
@@ -140,6 +143,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
     cfg = merge_config(config)
     building = reading.building
     drift_limits(building.structure_type, cfg["tag"]["limits"])  # fail before the work
+    slip.slip_method(cfg["slip"]["method"])  # an unknown slip method too
     heights = np.asarray(building.story_heights_m, dtype=float)
     n_floors = heights.size + 1
     fs = float(cfg["stamps"]["grid_fs_hz"])
@@ -155,7 +159,9 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
         _stamps_and_noise(p, epoch0, fs, cfg)
     live = [p for p in phones if p.reject_reason is None]
     for p in live:
-        _denoise_and_slip(p, fs, cfg)
+        _denoise(p, fs, cfg)
+    live = [p for p in live if p.reject_reason is None]
+    _detect_slip(live, cfg)
     live = [p for p in live if p.reject_reason is None]
     if not live:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no usable phones")
@@ -292,8 +298,8 @@ def _pre_event_slice(own: resample.UniformRecord, cfg: dict) -> slice:
     return slice(round(cfg["pre_event"]["start_s"] * fs), round(cfg["pre_event"]["end_s"] * fs))
 
 
-def _denoise_and_slip(p: _Phone, fs: float, cfg: dict) -> None:
-    """Step 1 on x and y, then step 3 on the phone's own clock."""
+def _denoise(p: _Phone, fs: float, cfg: dict) -> None:
+    """Step 1 on x and y, on the phone's own clock; prepares the phone's slip input."""
     params = cfg["denoise"]
     if params["method"] != "modwpt":
         raise ValueError(f"denoise method {params['method']!r} is not available in the chain")
@@ -306,15 +312,32 @@ def _denoise_and_slip(p: _Phone, fs: float, cfg: dict) -> None:
             level=params["level"],
             noise_sigma_m_s2=float(p.noise_sigma[axis]),
         )
-    pre = _pre_event_slice(p.own, cfg)
     try:
-        p.slip = slip.detect_slip(
-            acc, fs, method=cfg["slip"]["method"], pre_event=pre, denoise=_identity
+        p.slip_input = slip.slip_input(
+            acc, fs, pre_event=_pre_event_slice(p.own, cfg), denoise=_identity
         )
     except ValueError as exc:
         p.reject_reason = f"slip detection failed: {exc}"
         return
     p.info["denoised_own"] = acc  # kept for the building-grid step, dropped from provenance
+
+
+def _detect_slip(phones: list[_Phone], cfg: dict) -> None:
+    """Step 3 for every phone at once (the LSTM batches all phones' windows)."""
+    method = cfg["slip"]["method"]
+    params = {k: v for k, v in cfg["slip"].items() if k not in ("method", "fusion_dilation_s")}
+    try:
+        results = slip.detect_slip_batch([p.slip_input for p in phones], method=method, **params)
+    except ValueError:  # one phone's failure must not stop the building: retry one by one
+        results = []
+        for p in phones:
+            try:
+                results.extend(slip.detect_slip_batch([p.slip_input], method=method, **params))
+            except ValueError as exc:
+                p.reject_reason = f"slip detection failed: {exc}"
+                results.append(None)
+    for p, result in zip(phones, results, strict=True):
+        p.slip = result
 
 
 def _identity(x: np.ndarray, fs: float) -> np.ndarray:  # the record is denoised already
@@ -789,13 +812,30 @@ def _unknown_result(building: io.Building, cfg: dict, rejected, reason: str) -> 
     }
 
 
-def slip_mask_rows(recording: io.PhoneRecording, *, method: str = "kcof") -> np.ndarray:
-    """CONTRACT §6: one 0/1 sliding flag per input row, in input order.
+@dataclass(frozen=True)
+class OwnRecord:
+    """One recording on its own clock, denoised like step 1, ready for a slip method.
 
-    The recording is cleaned and resampled on its own clock at its nominal
-    rate, denoised like the chain's step 1, the slip method runs on that
-    grid, and every input row takes the flag of its nearest grid sample
-    (rows inside gaps, where no grid sample holds data, are 0).
+    ``own``: the gap-aware uniform record at the nominal rate (t = 0 at the first kept stamp);
+    ``denoised_m_s2`` (m, 3): x and y denoised (MODWPT), z as resampled; ``pre_event``: the
+    still window's slice; ``row_index`` (n,): every input row's nearest grid sample;
+    ``kept_rows`` / ``kept_time_s``: the rows the stamp cleaning kept and their own-clock
+    times (s, increasing).
+    """
+
+    own: resample.UniformRecord
+    denoised_m_s2: np.ndarray
+    pre_event: slice
+    row_index: np.ndarray
+    kept_rows: np.ndarray
+    kept_time_s: np.ndarray
+
+
+def own_record(recording: io.PhoneRecording) -> OwnRecord:
+    """Clean, resample on the phone's own clock and denoise x, y (chain steps 0-1, one phone).
+
+    Raises ValueError, naming the device, when the first seconds hold no stillness to
+    measure the noise (CONTRACT §1) or the sensor is stuck.
     """
     cfg = merge_config()
     fs = float(recording.metadata.nominal_rate_hz)
@@ -820,6 +860,28 @@ def slip_mask_rows(recording: io.PhoneRecording, *, method: str = "kcof") -> np.
         raise ValueError(f"{recording.device_id}: pre-event record is constant (sensor stuck)")
     for axis in (0, 1):
         acc[:, axis] = denoise_modwpt(acc[:, axis], fs, noise_sigma_m_s2=float(sigma[axis]))
-    result = slip.detect_slip(acc, fs, method=method, pre_event=pre, denoise=_identity)
-    index = resample.grid_index(own, clean.row_time_s - t0)
-    return (result.mask[index] & own.valid[index]).astype(np.int8)
+    row_index = resample.grid_index(own, clean.row_time_s - t0)
+    return OwnRecord(own, acc, pre, row_index, np.asarray(clean.kept), clean.time_s - t0)
+
+
+def slip_mask_rows(
+    recording: io.PhoneRecording, *, method: str = "lstm", **params: object
+) -> np.ndarray:
+    """CONTRACT §6: one 0/1 sliding flag per input row, in input order.
+
+    The recording goes through :func:`own_record`, the slip method (``params`` are its
+    parameters, e.g. ``mu_k`` for ``"threshold"``) runs on that grid, and
+    every input row takes the flag of its nearest grid sample (rows inside gaps, where no
+    grid sample holds data, are 0).
+    """
+    rec = own_record(recording)
+    result = slip.detect_slip(
+        rec.denoised_m_s2,
+        rec.own.fs,
+        method=method,
+        pre_event=rec.pre_event,
+        denoise=_identity,
+        **params,
+    )
+    index = rec.row_index
+    return (result.mask[index] & rec.own.valid[index]).astype(np.int8)

@@ -121,6 +121,7 @@ and ``"edges"``.
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -135,9 +136,11 @@ from pipeline.wavelets import wavelet_edges
 
 __all__ = [
     "DEFAULT_PRE_EVENT_S",
+    "LEARNED_METHODS",
     "MASK_DILATION_S",
     "MAX_LEVEL_CV",
     "MIN_PLATEAU_S",
+    "SLIP_BATCH_METHODS",
     "SLIP_METHODS",
     "THRESHOLD_FACTOR",
     "TH_A_M_S2",
@@ -150,6 +153,8 @@ __all__ = [
     "SlipResult",
     "denoised_magnitude",
     "detect_slip",
+    "detect_slip_batch",
+    "dilate_mask",
     "drop_isolated",
     "drop_low_outliers",
     "edge_kcof",
@@ -157,6 +162,8 @@ __all__ = [
     "horizontal_acceleration",
     "identify_kcof",
     "register_slip_method",
+    "slip_input",
+    "slip_method",
     "threshold_mask",
 ]
 
@@ -492,7 +499,7 @@ def identify_kcof(
 # Masks
 
 
-def _dilate(mask: np.ndarray, fs: float, dilation_s: float) -> np.ndarray:
+def dilate_mask(mask: np.ndarray, fs: float, dilation_s: float) -> np.ndarray:
     """Widen (dilation_s > 0) or narrow (< 0) every True run by |dilation_s| on each side."""
     if (
         isinstance(dilation_s, bool)
@@ -530,7 +537,7 @@ def threshold_mask(
         raise ValueError("threshold_factor must be > 0 (0 would call every sample sliding).")
     with np.errstate(invalid="ignore"):
         mask = mag >= factor * mu_k * STANDARD_GRAVITY_M_S2
-    return _dilate(mask, fs, dilation_s)
+    return dilate_mask(mask, fs, dilation_s)
 
 
 @dataclass(frozen=True)
@@ -656,9 +663,34 @@ SlipMethod = Callable[..., SlipResult]
 SLIP_METHODS: dict[str, SlipMethod] = {}
 """Registered slip-detection methods by name (see :func:`register_slip_method`)."""
 
+SLIP_BATCH_METHODS: dict[str, Callable[..., list[SlipResult]]] = {}
+"""Optional batch forms ``fn(inputs: list[SlipInput], **params) -> list[SlipResult]`` of
+registered methods, for methods that are faster on many phones at once."""
 
-def register_slip_method(name: str) -> Callable[[SlipMethod], SlipMethod]:
-    """Decorator: register ``fn(data: SlipInput, **params) -> SlipResult`` under ``name``."""
+LEARNED_METHODS: dict[str, str] = {
+    "lstm": "pipeline.sliplearn.lstm",
+    "svm": "pipeline.sliplearn.classical",
+    "mlp": "pipeline.sliplearn.classical",
+}
+"""The learned classifiers of seed Ch. 4, by the module that registers them. They are
+imported on first use: torch takes a second or two to import."""
+
+
+def slip_method(name: str) -> SlipMethod:
+    """The registered method ``name``, importing a learned one on first use."""
+    if name not in SLIP_METHODS and name in LEARNED_METHODS:
+        importlib.import_module(LEARNED_METHODS[name])
+    if name not in SLIP_METHODS:
+        known = sorted(set(SLIP_METHODS) | set(LEARNED_METHODS))
+        raise ValueError(f"unknown slip method {name!r}; known: {known}.")
+    return SLIP_METHODS[name]
+
+
+def register_slip_method(
+    name: str, *, batch: Callable[..., list[SlipResult]] | None = None
+) -> Callable[[SlipMethod], SlipMethod]:
+    """Decorator: register ``fn(data: SlipInput, **params) -> SlipResult`` under ``name``,
+    with an optional batch form (:data:`SLIP_BATCH_METHODS`)."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"a slip method needs a non-empty name, got {name!r}.")
 
@@ -666,6 +698,8 @@ def register_slip_method(name: str) -> Callable[[SlipMethod], SlipMethod]:
         if name in SLIP_METHODS:
             raise ValueError(f"a slip method named {name!r} is already registered.")
         SLIP_METHODS[name] = fn
+        if batch is not None:
+            SLIP_BATCH_METHODS[name] = batch
         return fn
 
     return decorator
@@ -774,31 +808,66 @@ def detect_slip(
     SlipResult with an (n,) mask; ``mu_k_estimate`` None when no sliding was identified, in
     which case the mask is all False.
     """
-    if method not in SLIP_METHODS:
-        raise ValueError(f"unknown slip method {method!r}; known: {sorted(SLIP_METHODS)}.")
+    slip_method(method)  # an unknown name fails before any work
+    data = slip_input(acc_m_s2, fs, pre_event=pre_event, denoise=denoise)
+    return detect_slip_batch([data], method=method, **params)[0]
+
+
+def slip_input(
+    acc_m_s2: np.ndarray,
+    fs: float,
+    *,
+    pre_event: slice | tuple[float, ...] | np.ndarray | None = None,
+    denoise: Denoiser | None = None,
+) -> SlipInput:
+    """What a slip method receives for one phone (arguments as :func:`detect_slip`)."""
     fs = sampling_rate_hz(fs)
     horizontal = horizontal_acceleration(acc_m_s2, fs, pre_event=pre_event)
     valid = np.isfinite(horizontal).all(axis=1)
-    n = valid.size
-    if not valid.any():
-        notes = {"reason": "no finite sample: nothing to judge", "n_missing": n}
-        return SlipResult(np.zeros(n, dtype=bool), None, method, notes)
-    data = SlipInput(
-        horizontal_m_s2=horizontal,
-        magnitude_m_s2=denoised_magnitude(horizontal, fs, denoise=denoise),
-        valid=valid,
-        fs=fs,
+    magnitude = (
+        denoised_magnitude(horizontal, fs, denoise=denoise)
+        if valid.any()
+        else np.full(valid.size, np.nan)
     )
-    result = SLIP_METHODS[method](data, **params)
-    mask = np.asarray(result.mask, dtype=bool)
-    if mask.shape != (n,):
-        raise ValueError(f"slip method {method!r} returned a mask of shape {mask.shape}, not {n}.")
-    mask = mask & valid
-    notes = {
-        **result.notes,
-        "method": method,
-        "n_samples": n,
-        "n_missing": int(n - valid.sum()),
-        "slip_fraction": float(mask.mean()) if n else 0.0,
-    }
-    return SlipResult(mask, result.mu_k_estimate, method, notes, result.kcof)
+    return SlipInput(horizontal_m_s2=horizontal, magnitude_m_s2=magnitude, valid=valid, fs=fs)
+
+
+def detect_slip_batch(
+    inputs: list[SlipInput], *, method: str = "kcof", **params: object
+) -> list[SlipResult]:
+    """:func:`detect_slip` for several prepared phones (:func:`slip_input`) at once.
+
+    A method registered with a batch form (:data:`SLIP_BATCH_METHODS`: the LSTM runs all
+    phones' windows as one batch) gets them together; others run phone by phone. A phone with
+    no finite sample gets an all-False mask without running the method.
+    """
+    method_fn = slip_method(method)
+    judged = [d for d in inputs if d.valid.any()]
+    if method in SLIP_BATCH_METHODS:
+        raw = SLIP_BATCH_METHODS[method](judged, **params) if judged else []
+    else:
+        raw = [method_fn(d, **params) for d in judged]
+    results = iter(raw)
+    out = []
+    for data in inputs:
+        n = data.valid.size
+        if not data.valid.any():
+            notes = {"reason": "no finite sample: nothing to judge", "n_missing": n}
+            out.append(SlipResult(np.zeros(n, dtype=bool), None, method, notes))
+            continue
+        result = next(results)
+        mask = np.asarray(result.mask, dtype=bool)
+        if mask.shape != (n,):
+            raise ValueError(
+                f"slip method {method!r} returned a mask of shape {mask.shape}, not {n}."
+            )
+        mask = mask & data.valid
+        notes = {
+            **result.notes,
+            "method": method,
+            "n_samples": n,
+            "n_missing": int(n - data.valid.sum()),
+            "slip_fraction": float(mask.mean()) if n else 0.0,
+        }
+        out.append(SlipResult(mask, result.mu_k_estimate, method, notes, result.kcof))
+    return out

@@ -7,7 +7,7 @@ import pytest
 
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
-from pipeline.chain import assess_folder, merge_config, slip_mask_rows
+from pipeline.chain import CONFIG_VERSION, assess_folder, merge_config, slip_mask_rows
 from pipeline.io import read_recording
 from service.cli import main
 
@@ -51,7 +51,8 @@ def test_result_follows_the_contract(full):
         assert story["source"] == "measured"
         assert story["peak_idr_low"] <= story["peak_idr"] <= story["peak_idr_high"]
     assert all(len(f["devices_used"]) == 3 for f in result["floors"])
-    assert result["provenance"]["config"]["version"] == 1
+    assert result["provenance"]["config"]["version"] == CONFIG_VERSION
+    assert result["provenance"]["config"]["slip"]["method"] == "lstm"
 
 
 def test_drift_is_close_to_the_truth(full):

@@ -350,3 +350,25 @@ def test_method_registry_is_extensible():
 def test_bad_sampling_rate(fs):
     with pytest.raises(ValueError):
         slip.detect_slip(np.zeros((400, 3)), fs, pre_event=(0.0, 0.0), denoise=lowpass)
+
+
+SAMPLE_PHONES = (("bare", 0.5, 1), ("shell", 0.8, 2), ("shell", 0.2, 3))
+"""A sliding bare phone, a sliding shell and a shell that sticks."""
+
+
+@pytest.mark.parametrize("method", ["kcof", "lstm"])
+def test_batch_detection_equals_phone_by_phone(method):
+    accs = [simulate(surface, pga, seed)[0] for surface, pga, seed in SAMPLE_PHONES]
+    pre = slice(0, round(PRE_S * FS_HZ))
+    inputs = [slip.slip_input(a, FS_HZ, pre_event=pre, denoise=lowpass) for a in accs]
+    batch = slip.detect_slip_batch(inputs, method=method)
+    for acc, together in zip(accs, batch, strict=True):
+        alone = slip.detect_slip(acc, FS_HZ, method=method, pre_event=pre, denoise=lowpass)
+        np.testing.assert_array_equal(together.mask, alone.mask)
+        assert together.mu_k_estimate == alone.mu_k_estimate
+    assert any(r.mask.any() for r in batch)  # the sample does slide
+
+
+def test_unknown_method_names_the_learned_ones_too():
+    with pytest.raises(ValueError, match="lstm"):
+        slip.slip_method("no-such-method")
