@@ -37,7 +37,8 @@ def test_inputs_of_a_200_hz_record_run_at_100_hz_and_keep_gaps_missing():
 
 
 def test_windows_keep_every_sample_exactly_once():
-    for n in (1, 799, 800, 801, 5000):
+    core = round(lstm.WINDOW_S * lstm.MODEL_FS_HZ)
+    for n in (1, core - 1, core, core + 1, 5 * core + 7):
         kept = np.zeros(n, dtype=int)
         for r0, r1, k0, k1 in lstm.windows(n):
             assert 0 <= r0 <= k0 < k1 <= r1 <= n
