@@ -55,6 +55,7 @@ import scipy
 from scipy.signal.windows import tukey
 
 from bench.paths import DEFAULT_GROUND_MOTIONS, REPO, RESULTS_DIR
+from bench.slip_data import TEST_EVENTS as HELD_OUT_EVENTS  # the slip LSTM never saw these
 from clients.sim import building as building_model
 from clients.sim import scenario as sim_scenario
 from clients.sim.groundmotion import GroundMotion, pad_quiet, read_ground_motion, resample
@@ -327,18 +328,22 @@ def _slim(result: dict) -> dict:
     }
 
 
-def assess_one(folder: str) -> dict:
-    """Worker: quaketag's chain and the baseline on one folder, with wall times."""
-    from pipeline.chain import assess_folder  # the lead is editing it: import late
+def assess_one(job: tuple[str, list[str]]) -> dict:
+    """Worker: quaketag's chain (once per slip method, the first is the headline) and the
+    baseline on one folder, with wall times."""
+    from pipeline.chain import assess_folder
 
+    folder, slip_methods = job
     out: dict = {"folder": folder}
-    started = time.perf_counter()
-    try:
-        out["quaketag"] = _slim(assess_folder(folder))
-    except Exception as exc:  # a chain bug must not stop the bench: report it
-        out["quaketag"] = {"error": f"{type(exc).__name__}: {exc}"}
-        out["quaketag_traceback"] = traceback.format_exc(limit=6)
-    out["quaketag_s"] = time.perf_counter() - started
+    for k, method in enumerate(slip_methods):
+        key = "quaketag" if k == 0 else f"quaketag:{method}"
+        started = time.perf_counter()
+        try:
+            out[key] = _slim(assess_folder(folder, {"slip": {"method": method}}))
+        except Exception as exc:  # a chain bug must not stop the bench: report it
+            out[key] = {"error": f"{type(exc).__name__}: {exc}"}
+            out[f"{key}_traceback"] = traceback.format_exc(limit=6)
+        out[f"{key}_s"] = time.perf_counter() - started
     started = time.perf_counter()
     out["baseline"] = _slim(assess_baseline(read_folder(folder)))
     out["baseline_s"] = time.perf_counter() - started
@@ -552,6 +557,33 @@ def common_factor(rows: list[dict], stories_of) -> tuple[float, float, int]:
     return _median(b), _median(q), len(q)
 
 
+def slip_method_table(totals: dict, rows: list[dict]) -> list[str]:
+    """The chain with each slip method's masks in step 3 (issue 4's "effect on the chain")."""
+    n_held = sum(r["spec"]["record"].split("_")[1] in HELD_OUT_EVENTS for r in rows)
+    lines = [
+        "",
+        "## Slip masks in the chain",
+        "",
+        "The same scenarios assessed with each slip method in step 3 (`--slip-methods`). "
+        f"'held out': the {n_held} scenarios whose record is from an earthquake the LSTM never "
+        f"trained on ({', '.join(HELD_OUT_EVENTS)}; `bench/slip_data.py`); the other records "
+        "were among its training ground motions (in other buildings, with other phones).",
+        "",
+        "| slip method | scenarios | median rel. IDR error | sticking stories | tag agreement "
+        "| red -> green |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, group in (("all", "slip_methods"), ("held out", "slip_methods_held_out")):
+        for method, t in totals[group].items():
+            n = len(rows) if label == "all" else n_held
+            lines.append(
+                f"| {method} ({label}) | {n} | {_pct(t['median'])} (n={t['n_stories']}) | "
+                f"{_pct(t['median_sticking'])} (n={t['n_sticking']}) | "
+                f"{_pct(t['tag_agreement'])} | {t['red_to_green']} |"
+            )
+    return lines
+
+
 def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
     q, b = totals["quaketag"], totals["baseline"]
     fb_all, fq_all, n_all = common_factor(
@@ -644,6 +676,7 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
     if errors:
         lines += ["", "Chain errors:", ""]
         lines += [f"- {r['spec']['name']}: {r['quaketag_raw']['error'][:300]}" for r in errors]
+    lines += slip_method_table(totals, rows)
     lines += ["", "## Timing", ""]
     if timing is not None:
         ts = timing["assess_folder_s"]
@@ -731,7 +764,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ground-motions", type=Path, default=DEFAULT_GROUND_MOTIONS)
     parser.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
+    parser.add_argument(
+        "--slip-methods",
+        default="lstm,kcof",
+        help="comma-separated slip methods for the chain's step 3; the first is the headline, "
+        "the others are compared in their own table",
+    )
     args = parser.parse_args(argv)
+    slip_methods = [m.strip() for m in args.slip_methods.split(",") if m.strip()]
+    if not slip_methods:
+        raise ValueError("--slip-methods names no method")
     gm_dir = args.ground_motions.resolve()
     if not (gm_dir / "p695_far_field").is_dir():
         raise ValueError(f"--ground-motions {gm_dir} has no p695_far_field/ folder")
@@ -753,7 +795,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     print(f"assessing {len(specs)} scenario(s) ...", flush=True)
     with _pool(args.processes) as pool:
-        assessed = pool.map(assess_one, [str(folders[s.name]) for s in specs])
+        assessed = pool.map(assess_one, [(str(folders[s.name]), slip_methods) for s in specs])
     assess_s = time.perf_counter() - t0
 
     rows = []
@@ -776,7 +818,17 @@ def main(argv: list[str] | None = None) -> None:
                 "quaketag_traceback": a.get("quaketag_traceback"),
             }
         )
+        for method in slip_methods[1:]:
+            rows[-1][f"quaketag:{method}"] = score(a[f"quaketag:{method}"], truth)
     totals = {m: overall(rows, m) for m in ("quaketag", "baseline")}
+    totals["slip_methods"] = {slip_methods[0]: totals["quaketag"]} | {
+        m: overall(rows, f"quaketag:{m}") for m in slip_methods[1:]
+    }
+    held_out = [r for r in rows if r["spec"]["record"].split("_")[1] in HELD_OUT_EVENTS]
+    totals["slip_methods_held_out"] = {
+        m: overall(held_out, "quaketag" if k == 0 else f"quaketag:{m}")
+        for k, m in enumerate(slip_methods)
+    }
 
     print("timing ...", flush=True)
     t_folder = folders[t_spec.name]
