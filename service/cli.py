@@ -14,6 +14,9 @@ from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 
+SLIP_CLI_METHODS = ("lstm", "kcof", "threshold", "svm", "mlp", "edges")
+"""``quaketag slip --method`` choices ('threshold' needs the phone's KCOF, ``--mu-k``)."""
+
 
 class CliError(Exception):
     """A problem with the user's input, reported without a traceback."""
@@ -122,10 +125,33 @@ def cmd_slip(args: argparse.Namespace) -> int:
     from pipeline.chain import slip_mask_rows
     from pipeline.io import read_recording
 
+    params = {}
+    if args.method == "threshold":
+        if args.mu_k is None:
+            raise CliError("--method threshold needs --mu-k (the phone's kinetic friction)")
+        params["mu_k"] = args.mu_k
+    elif args.mu_k is not None:
+        raise CliError(f"--mu-k applies to --method threshold only, not {args.method}")
     recording = read_recording(args.recording)
-    mask = slip_mask_rows(recording, method=args.method)
+    mask = slip_mask_rows(recording, method=args.method, **params)
     rows = [f"{t!r},{int(m)}" for t, m in zip(recording.time_s.tolist(), mask, strict=True)]
     _write_atomic(Path(args.out), "time_s,sliding\n" + "\n".join(rows) + "\n")
+    return 0
+
+
+def cmd_train_slip(args: argparse.Namespace) -> int:
+    from pipeline.sliplearn.train import TrainConfig, train_from_folder
+
+    cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
+    card = train_from_folder(args.data, Path(args.out), cfg)
+    line = f"model written to {args.out} (threshold {card['threshold']})"
+    if "test" in card:
+        t = card["test"]
+        line += (
+            f"; held-out test: accuracy {t['active_accuracy']:.3f}, "
+            f"slip recall {t['active_recall']:.3f} during shaking"
+        )
+    print(line)
     return 0
 
 
@@ -150,33 +176,161 @@ def _write_atomic(path: Path, text: str) -> None:
         raise CliError(f"cannot write {path}: {exc.strerror}") from exc
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Simulate the demo building, assess it, and print the estimate beside the truth."""
-    from pipeline.chain import assess_folder
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The service: REST API, zenoh ingest, workers and store (``service.serve``)."""
+    import logging
 
-    sim_args = argparse.Namespace(
-        ground_motion="stochastic:seed=7,pga_g=0.35,duration_s=25",
-        scale=1.0,
-        building=str(resources.files("clients.sim") / "buildings" / "demo-4story.json"),
-        phones=None,
-        phones_per_floor=3,
-        skip_floor=[],
-        seed=7,
-        out=args.out,
-        quiet=False,
+    import zenoh
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from service.serve import Service, run
+    from service.settings import DEV_ADMIN_KEY, Settings, with_dev_admin_key
+
+    overrides: dict = {}
+    if args.data_dir is not None:
+        overrides["data_dir"] = Path(args.data_dir)
+    if args.database_url is not None:
+        overrides["database_url"] = args.database_url
+    if args.zenoh_listen is not None:
+        overrides["zenoh_listen"] = [args.zenoh_listen]
+    settings, dev_key = with_dev_admin_key(Settings(**overrides))
+    if dev_key:
+        print(
+            f"quaketag serve: QUAKETAG_ADMIN_KEY is not set; registration uses the development "
+            f"admin key {DEV_ADMIN_KEY!r} (set QUAKETAG_ADMIN_KEY outside development)",
+            flush=True,
+        )
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    cmd_simulate(sim_args)
-    result = assess_folder(args.out)
-    truth = json.loads((Path(args.out) / "truth" / "truth.json").read_text())
-    print("\nassessment (quaketag assess) vs truth:")
-    print(f"  tag: {result['tag']} (true {truth['tag']})")
-    for est, true in zip(result["stories"], truth["stories"], strict=True):
-        value = "unknown" if est["peak_idr"] is None else f"{est['peak_idr']:.4f}"
-        band = ""
-        if "peak_idr_low" in est:
-            band = f"  90 % band {est['peak_idr_low']:.4f}-{est['peak_idr_high']:.4f}"
-        print(f"  story {est['story']}: {value} (true {true['peak_idr']:.4f}){band}")
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # /readyz asks it every call
+    service = Service(settings, host=args.host, port=args.port)
+    try:
+        return run(service, announce=lambda line: print(line, flush=True))
+    except (OSError, RuntimeError, zenoh.ZError, SQLAlchemyError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CliError(f"could not start: {first_line}") from exc
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Replay a contract folder into a running service (``clients.replay``)."""
+    import os
+
+    from clients.replay import ReplayError, replay
+    from service.settings import DEV_ADMIN_KEY
+
+    admin_key = args.admin_key or os.environ.get("QUAKETAG_ADMIN_KEY") or DEV_ADMIN_KEY
+    try:
+        report = replay(
+            args.folder,
+            transport=args.transport,
+            api=args.api,
+            admin_key=admin_key,
+            zenoh_connect=args.zenoh_connect,
+            speed=args.speed,
+            log=lambda line: print(f"quaketag replay: {line}", file=sys.stderr),
+        )
+    except ReplayError as exc:
+        print(f"quaketag replay: {exc}", file=sys.stderr)
+        return 1
+    print(report.line())
     return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Simulate the demo building, serve, replay it over zenoh, print the REST result vs truth."""
+    from service.demo import run_demo
+
+    def simulate(out: str) -> None:
+        cmd_simulate(
+            argparse.Namespace(
+                ground_motion="stochastic:seed=7,pga_g=0.35,duration_s=25",
+                scale=1.0,
+                building=str(resources.files("clients.sim") / "buildings" / "demo-4story.json"),
+                phones=None,
+                phones_per_floor=3,
+                skip_floor=[],
+                seed=7,
+                out=out,
+                quiet=False,
+            )
+        )
+
+    try:
+        return run_demo(Path(args.out), simulate)
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from exc
+
+
+EXPORT_PATHS = {
+    "geojson": "/v1/exports/assessments.geojson",
+    "quakeml": "/v1/exports/events.quakeml",
+    "mseed": "/v1/buildings/{building}/export.mseed",
+    "stationxml": "/v1/buildings/{building}/export.stationxml",
+}
+"""``quaketag export`` formats and the REST path each is fetched from."""
+
+DEFAULT_API = "http://127.0.0.1:8000"
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """GeoJSON, QuakeML, miniSEED or StationXML from a service, or GeoJSON from result files."""
+    if args.result:
+        from service.exports import geojson_from_results
+
+        if args.format != "geojson":
+            raise CliError(f"--result makes geojson only, not {args.format}; use --api")
+        if args.api is not None or args.building is not None:
+            raise CliError("--result reads files; it takes no --api or --building")
+        results = [_read_json(path, "result file") for path in args.result]
+        buildings = [_read_json(path, "building file") for path in args.building_file]
+        doc = geojson_from_results(results, buildings)
+        body = (json.dumps(doc, indent=2) + "\n").encode("utf-8")
+    else:
+        if args.building_file:
+            raise CliError("--building-file goes with --result")
+        body = _fetch_export(args.api or DEFAULT_API, args.format, args.building)
+    _write_atomic_bytes(Path(args.out), body)
+    print(f"{args.format} written to {args.out} ({len(body)} bytes)")
+    return 0
+
+
+def _fetch_export(api: str, fmt: str, building: str | None) -> bytes:
+    from urllib.parse import quote
+
+    import httpx
+
+    path, params = EXPORT_PATHS[fmt], {}
+    if "{building}" in path:
+        if not building:
+            raise CliError(f"export {fmt} needs --building ID")
+        path = path.format(building=quote(building, safe=""))
+    elif building:
+        if fmt != "quakeml":
+            raise CliError(f"export {fmt} covers every building; it takes no --building")
+        params["building_id"] = building
+    url = api.rstrip("/") + path
+    try:
+        response = httpx.get(url, params=params, timeout=60.0)
+    except (httpx.HTTPError, httpx.InvalidURL) as exc:
+        raise CliError(f"cannot reach {url}: {exc}") from exc
+    if response.status_code != 200:
+        try:
+            detail = response.json().get("detail")
+        except (ValueError, AttributeError):
+            detail = response.text[:200]
+        raise CliError(f"{url} answered {response.status_code}: {' '.join(str(detail).split())}")
+    return response.content
+
+
+def _write_atomic_bytes(path: Path, body: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_bytes(body)
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise CliError(f"cannot write {path}: {exc.strerror}") from exc
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -224,8 +378,23 @@ def build_parser() -> argparse.ArgumentParser:
     slp = sub.add_parser("slip", help="per-row slip mask of one recording (CONTRACT §6)")
     slp.add_argument("recording", help="<stem>.csv with <stem>.json beside it")
     slp.add_argument("--out", required=True, help="mask CSV: time_s,sliding")
-    slp.add_argument("--method", default="kcof", help="slip detector (kcof, threshold, edges)")
+    slp.add_argument(
+        "--method",
+        default="lstm",
+        choices=SLIP_CLI_METHODS,
+        help="slip detector: the shipped LSTM (default, seed §4.3.7), the KCOF method "
+        "(seed §3.6.3), a threshold at a known KCOF (--mu-k; seed §3.7), the SVM or MLP "
+        "(seed §4.3.7) or the wavelet-edge method (seed §3.6.1)",
+    )
+    slp.add_argument("--mu-k", type=float, help="the phone's KCOF, for --method threshold")
     slp.set_defaults(func=cmd_slip)
+
+    trn = sub.add_parser("train-slip", help="train the stick/slip LSTM on simulated folders")
+    trn.add_argument("--data", required=True, help="folder of `quaketag simulate` outputs")
+    trn.add_argument("--out", required=True, help="model file (.pt); its card goes beside it")
+    trn.add_argument("--epochs", type=int, default=12)
+    trn.add_argument("--seed", type=int, default=0)
+    trn.set_defaults(func=cmd_train_slip)
 
     cal = sub.add_parser("calibrate", help="six-position calibration (seed §3.3.1)")
     cal.add_argument(
@@ -237,6 +406,70 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cal.add_argument("--out", required=True, help="calibration JSON")
     cal.set_defaults(func=cmd_calibrate)
+
+    srv = sub.add_parser("serve", help="REST API, zenoh ingest, workers and store in one process")
+    srv.add_argument("--host", default="127.0.0.1", help="HTTP address (default 127.0.0.1)")
+    srv.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000; 0: any)")
+    srv.add_argument(
+        "--zenoh-listen",
+        metavar="ENDPOINT",
+        help="zenoh listen endpoint (default tcp/127.0.0.1:7447, or QUAKETAG_ZENOH_LISTEN)",
+    )
+    srv.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="SQLAlchemy URL (default SQLite under --data-dir; postgresql+psycopg://...)",
+    )
+    srv.add_argument(
+        "--data-dir", metavar="DIR", help="folder of the SQLite database (default quaketag-data)"
+    )
+    srv.set_defaults(func=cmd_serve)
+
+    rep = sub.add_parser("replay", help="replay a contract folder into a running service")
+    rep.add_argument("folder", metavar="DIR")
+    rep.add_argument("--transport", choices=("zenoh", "http"), default="zenoh")
+    rep.add_argument("--api", default="http://127.0.0.1:8000", help="the service's REST URL")
+    rep.add_argument(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        default="tcp/127.0.0.1:7447",
+        help="the service's zenoh endpoint (default tcp/127.0.0.1:7447)",
+    )
+    rep.add_argument(
+        "--admin-key", help="admin key for registration (default QUAKETAG_ADMIN_KEY, else dev key)"
+    )
+    rep.add_argument(
+        "--speed",
+        choices=("1", "max"),
+        default="max",
+        help="1: paced by the recording's clock; max: as fast as the service takes it",
+    )
+    rep.set_defaults(func=cmd_replay)
+
+    exp = sub.add_parser(
+        "export", help="GeoJSON, QuakeML, miniSEED or StationXML from a service (or results)"
+    )
+    exp.add_argument("format", choices=sorted(EXPORT_PATHS))
+    exp.add_argument("--api", help=f"the service's REST URL (default {DEFAULT_API})")
+    exp.add_argument(
+        "--building", metavar="ID", help="the building (mseed, stationxml; quakeml: filter)"
+    )
+    exp.add_argument(
+        "--result",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="geojson from `quaketag assess` result files instead of a service (repeatable)",
+    )
+    exp.add_argument(
+        "--building-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="building.json of a --result, for its location (repeatable)",
+    )
+    exp.add_argument("--out", required=True, help="output file")
+    exp.set_defaults(func=cmd_export)
 
     demo = sub.add_parser("demo", help="the main job end to end on the embedded default")
     demo.add_argument("--out", default="demo-out")

@@ -1,0 +1,326 @@
+"""``quaketag replay``: play a folder of recordings into a running service, as its phones would.
+
+For a CONTRACT §1-2 folder (``quaketag simulate`` writes them):
+
+1. **register** the building (``POST /v1/buildings``, admin key) and every
+   phone (``POST /v1/devices``), which returns each phone's token;
+2. **shift** the stamps to the present by a whole number of seconds ``S``
+   (the recordings may be from the past or, simulated, from the future, and
+   the service refuses stamps more than ``max_future_skew_s`` ahead of its
+   clock). ``--speed max``: the folder's latest stamp maps to now,
+   ``S = floor(now - t_last)``, so every stamp is in the past; ``--speed 1``:
+   its earliest stamp maps to now, ``S = floor(now - t_first)``, and each
+   message goes out when the wall clock reaches its last (shifted) stamp, as a
+   live phone would send it. A whole-second shift keeps every stamp's
+   fraction, so the chain sees the same sample grid as ``quaketag assess`` on
+   the folder;
+3. **noise**: each phone's first ``noise_s`` (10 s) as one noise message
+   (rows whose stamp does not increase are left out: the window is only
+   statistics), sent before its chunks at ``--speed max`` and when its window
+   is complete at ``--speed 1``;
+4. **chunks** of about ``chunk_s`` (1 s) in the file's row order, a new chunk
+   also at every repeated or backwards stamp (the wire wants stamps that
+   increase inside a chunk), numbered from seq 0 per phone. All phones'
+   chunks go out interleaved in stamp order, like a fleet of phones; over
+   HTTP at ``--speed max`` a phone's chunks of each ``batch_s`` (5 s) slice
+   go in one request;
+5. **confirm**: over HTTP every answer lists the stored seqs (the answer
+   comes after commit); over zenoh (fire and forget) the replay polls each
+   device's ``status`` key (:mod:`service.transport.base`) until every seq is
+   stored, resends what is missing once, and fails if anything is still
+   missing, with the refusals the service reported.
+
+:func:`replay` returns a :class:`ReplayReport` and raises
+:class:`ReplayError` (with a sentence saying what failed) otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from pipeline import contract, io
+from pipeline.units import NS_PER_S
+from service.transport import DeliveryError, DeviceRef, MemoryTransport, Sender, open_sender
+from service.wire import Frame, FrameKind
+
+SPEEDS = ("1", "max")
+CONFIRM_TIMEOUT_S = 30.0
+"""Over zenoh: how long to wait for the stored-seq count to grow before giving up."""
+
+
+class ReplayError(RuntimeError):
+    """The replay could not get every chunk accepted (or could not start)."""
+
+
+@dataclass
+class Phone:
+    """One phone of the folder, ready to send."""
+
+    device: DeviceRef
+    noise: Frame | None
+    chunks: list[Frame]
+
+
+@dataclass
+class ReplayReport:
+    building_id: str
+    devices: int
+    chunks: int
+    samples: int
+    shift_s: int
+    elapsed_s: float
+    skipped: list[str] = field(default_factory=list)
+
+    def line(self) -> str:
+        return (
+            f"replayed {self.building_id}: {self.devices} phones, {self.chunks} chunks "
+            f"({self.samples} samples) accepted in {self.elapsed_s:.1f} s; stamps shifted by "
+            f"{self.shift_s:+d} s"
+        )
+
+
+# ---------------------------------------------------------------------------- folder
+
+
+@dataclass
+class _Recording:
+    stem: str
+    doc: dict
+    recording: io.PhoneRecording
+
+
+def read_recordings(folder: Path) -> tuple[dict, list[_Recording], list[str]]:
+    """The building document, the readable recordings (by stem) and what was skipped."""
+    if not folder.is_dir():
+        raise ReplayError(f"{folder} is not a folder")
+    building_path = folder / contract.BUILDING_FILE
+    try:
+        building_doc = json.loads(building_path.read_text(encoding="utf-8"))
+        building = io.Building.from_dict(building_doc)
+    except (OSError, ValueError) as exc:
+        raise ReplayError(f"{building_path}: {exc}") from exc
+    out, skipped = [], []
+    for csv in sorted(folder.glob("*.csv")):
+        meta = csv.with_suffix(".json")
+        if not meta.is_file():
+            skipped.append(f"{csv.name}: no {meta.name} beside it")
+            continue
+        try:
+            recording = io.read_recording(csv, meta, building=building)
+            doc = json.loads(meta.read_text(encoding="utf-8"))
+        except ValueError as exc:
+            skipped.append(f"{csv.name}: {exc}")
+            continue
+        out.append(_Recording(csv.stem, doc, recording))
+    if not out:
+        raise ReplayError(f"{folder}: no readable recording")
+    return building_doc, out, skipped
+
+
+def to_ns(time_s: np.ndarray, shift_s: int) -> np.ndarray:
+    """Epoch seconds to int64 ns, shifted by a whole number of seconds."""
+    return np.round(np.asarray(time_s, dtype=np.float64) * NS_PER_S).astype(np.int64) + (
+        int(shift_s) * NS_PER_S
+    )
+
+
+def noise_frame(device_id: str, time_ns: np.ndarray, acc: np.ndarray, noise_s: float) -> Frame:
+    """The first ``noise_s`` of a recording, rows with a non-increasing stamp left out."""
+    inside = np.flatnonzero(time_ns < time_ns[0] + int(noise_s * NS_PER_S))
+    keep = [int(inside[0])]
+    for i in inside[1:]:
+        if time_ns[i] > time_ns[keep[-1]]:
+            keep.append(int(i))
+    return Frame(FrameKind.NOISE, device_id, 0, time_ns[keep], acc[keep])
+
+
+def chunk_frames(
+    device_id: str, time_ns: np.ndarray, acc: np.ndarray, chunk_s: float, max_samples: int
+) -> list[Frame]:
+    """Chunks of about ``chunk_s`` in row order; a new one at every non-increasing stamp."""
+    span_ns = int(chunk_s * NS_PER_S)
+    frames: list[Frame] = []
+    start = 0
+    n = time_ns.size
+    for i in range(1, n + 1):
+        if i < n:
+            steps_back = time_ns[i] <= time_ns[i - 1]
+            full = time_ns[i] - time_ns[start] >= span_ns or i - start >= max_samples
+            if not (steps_back or full):
+                continue
+        frames.append(
+            Frame(FrameKind.CHUNK, device_id, len(frames), time_ns[start:i], acc[start:i])
+        )
+        start = i
+    return frames
+
+
+# ---------------------------------------------------------------------------- REST
+
+
+def register(
+    api: str, admin_key: str, building_doc: dict, docs: list[dict], *, timeout_s: float = 30.0
+) -> dict[str, str]:
+    """Register the building and the phones; their tokens by device id."""
+    headers = {"X-Admin-Key": admin_key}
+    tokens: dict[str, str] = {}
+    try:
+        with httpx.Client(base_url=api.rstrip("/"), timeout=timeout_s) as client:
+            r = client.post("/v1/buildings", json=building_doc, headers=headers)
+            _check(r, f"registering building {building_doc.get('building_id')!r}")
+            for doc in docs:
+                r = client.post("/v1/devices", json=doc, headers=headers)
+                _check(r, f"registering device {doc.get('device_id')!r}")
+                tokens[doc["device_id"]] = r.json()["token"]
+    except httpx.TransportError as exc:
+        raise ReplayError(f"cannot reach the service at {api}: {exc}") from exc
+    return tokens
+
+
+def _check(response: httpx.Response, what: str) -> None:
+    if response.status_code < 400:
+        return
+    try:
+        detail = response.json().get("detail")
+    except ValueError:
+        detail = response.text[:300]
+    hint = " (wrong --admin-key?)" if response.status_code == 401 else ""
+    raise ReplayError(f"{what}: HTTP {response.status_code}: {detail}{hint}")
+
+
+# ---------------------------------------------------------------------------- replay
+
+
+def replay(
+    folder: str | Path,
+    *,
+    transport: str,
+    api: str,
+    admin_key: str,
+    zenoh_connect: str = "tcp/127.0.0.1:7447",
+    speed: str = "max",
+    chunk_s: float = 1.0,
+    noise_s: float = 10.0,
+    batch_s: float = 5.0,
+    max_samples: int = 10_000,
+    memory: MemoryTransport | None = None,
+    clock: Callable[[], float] = time.time,
+    sleep: Callable[[float], None] = time.sleep,
+    log: Callable[[str], None] = lambda _line: None,
+) -> ReplayReport:
+    """Replay ``folder`` into the service at ``api`` (module docstring)."""
+    if speed not in SPEEDS:
+        raise ReplayError(f"--speed must be one of {SPEEDS}, got {speed!r}")
+    if chunk_s <= 0 or noise_s <= 0 or batch_s <= 0:
+        raise ReplayError("chunk_s, noise_s and batch_s must be positive")
+    started = time.monotonic()
+    building_doc, recordings, skipped = read_recordings(Path(folder))
+    for line in skipped:
+        log(f"skipped {line}")
+    docs = [{k: v for k, v in r.doc.items() if k != "start_epoch_s"} for r in recordings]
+    tokens = register(api, admin_key, building_doc, docs)
+
+    t_first = min(float(r.recording.time_s.min()) for r in recordings)
+    t_last = max(float(r.recording.time_s.max()) for r in recordings)
+    now = clock()
+    shift_s = math.floor(now - (t_last if speed == "max" else t_first))
+
+    phones = []
+    for r in recordings:
+        meta = r.recording.metadata
+        time_ns = to_ns(r.recording.time_s, shift_s)
+        acc = np.asarray(r.recording.acc_m_s2)
+        device = DeviceRef(meta.device_id, meta.building_id, meta.floor, tokens[meta.device_id])
+        noise = noise_frame(meta.device_id, time_ns, acc, noise_s)
+        if noise.n < 2:
+            log(f"{meta.device_id}: fewer than 2 samples in its first {noise_s} s; no noise sent")
+            noise = None
+        chunks = chunk_frames(meta.device_id, time_ns, acc, chunk_s, max_samples)
+        phones.append(Phone(device, noise, chunks))
+
+    try:
+        sender = open_sender(transport, api=api, zenoh_connect=[zenoh_connect], memory=memory)
+    except (ValueError, RuntimeError) as exc:
+        raise ReplayError(str(exc)) from exc
+    try:
+        _send_all(sender, phones, transport, speed, batch_s, clock, sleep)
+        _confirm_all(sender, phones, transport)
+    except DeliveryError as exc:
+        raise ReplayError(str(exc)) from exc
+    finally:
+        sender.close()
+    return ReplayReport(
+        building_id=building_doc["building_id"],
+        devices=len(phones),
+        chunks=sum(len(p.chunks) for p in phones),
+        samples=sum(f.n for p in phones for f in p.chunks),
+        shift_s=shift_s,
+        elapsed_s=time.monotonic() - started,
+        skipped=skipped,
+    )
+
+
+def _schedule(phones: list[Phone], transport: str, speed: str, batch_s: float):
+    """``(due_ns, phone, kind, frames)`` in send order: noise first (max), then by stamp."""
+    items = []
+    for p in phones:
+        if p.noise is not None:
+            due = 0 if speed == "max" else p.noise.t_last_ns
+            items.append((due, 0, p, FrameKind.NOISE, [p.noise]))
+    if transport == "http" and speed == "max":
+        slice_ns = int(batch_s * NS_PER_S)
+        for p in phones:
+            groups: dict[int, list[Frame]] = {}
+            for f in p.chunks:
+                groups.setdefault(f.t_first_ns // slice_ns, []).append(f)
+            for key, frames in groups.items():
+                items.append((key * slice_ns, 1, p, FrameKind.CHUNK, frames))
+    else:
+        for p in phones:
+            for f in p.chunks:
+                items.append((f.t_last_ns, 1, p, FrameKind.CHUNK, [f]))
+    if speed == "max":  # noise before any chunk
+        items.sort(key=lambda it: (it[1], it[0], it[2].device.device_id))
+    else:
+        items.sort(key=lambda it: (it[0], it[1], it[2].device.device_id))
+    return items
+
+
+def _send_all(sender: Sender, phones, transport, speed, batch_s, clock, sleep) -> None:
+    for due_ns, _, phone, kind, frames in _schedule(phones, transport, speed, batch_s):
+        if speed == "1":
+            wait_s = due_ns / NS_PER_S - clock()
+            if wait_s > 0:
+                sleep(wait_s)
+        if kind is FrameKind.NOISE:
+            sender.send_noise(phone.device, frames[0])
+        else:
+            sender.send_chunks(phone.device, frames)
+
+
+def _confirm_all(sender: Sender, phones: list[Phone], transport: str) -> None:
+    problems = []
+    for p in phones:
+        seqs = {f.seq for f in p.chunks}
+        missing = sender.confirm(p.device, seqs, timeout_s=CONFIRM_TIMEOUT_S)
+        if missing:  # resend once: ingest is idempotent by (device_id, seq)
+            sender.send_chunks(p.device, [f for f in p.chunks if f.seq in missing])
+            missing = sender.confirm(p.device, seqs, timeout_s=CONFIRM_TIMEOUT_S)
+        if missing:
+            refusals = sender.refusals(p.device)
+            why = "; ".join(f"{r['code']}: {r['detail']}" for r in refusals[-3:])
+            problems.append(
+                f"{p.device.device_id}: {len(missing)} of {len(seqs)} chunks not stored "
+                f"(first missing seq {min(missing)})"
+                + (f"; the service said: {why}" if why else "")
+            )
+    if problems:
+        raise ReplayError(f"over {transport}: " + " | ".join(problems))

@@ -1,0 +1,211 @@
+"""``quaketag serve``: the REST API, the zenoh ingest, the workers and the store in one process.
+
+:class:`Service` composes, in this order:
+
+1. the database migrated to the head (:func:`service.migrations.upgrade`);
+2. the chain's process pool (``spawn``, one torch thread per process,
+   :func:`service.workers.assessment.pool_init`; ``chain_processes=0`` runs the
+   chain in the workers' job thread instead) and the :class:`~service.workers.Workers`;
+3. the FastAPI app (:func:`service.api.app.create_app`) with the workers as
+   its ingest listener;
+4. the zenoh session, a peer listening on ``settings.zenoh_listen`` with
+   multicast scouting as ``settings.zenoh_multicast_scouting`` (off by
+   default), whose :class:`~service.transport.base.Ingestor` calls the same
+   store functions and the same listener list as the HTTP routes;
+5. uvicorn, in a thread of its own, on a socket bound before it starts (so
+   port 0 picks a free port and the address is known).
+
+:meth:`Service.stop` undoes it in reverse: uvicorn stops accepting and
+finishes its requests, the zenoh subscribers are undeclared and their
+threads finish the sample in hand, the workers handle what is queued and the
+assessment in progress, the pool and the engine are closed. :func:`run` does
+that on SIGINT or SIGTERM and returns 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import socket
+import threading
+import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from typing import Any
+
+from service import migrations
+from service.api.app import create_app
+from service.settings import Settings
+from service.store.db import make_engine, make_sessionmaker
+from service.transport.base import Ingestor
+from service.transport.zenoh_transport import ZenohTransport, zenoh_config
+from service.workers.assessment import pool_init, warm_up
+from service.workers.building import WorkerConfig
+from service.workers.manager import Workers
+
+log = logging.getLogger(__name__)
+
+STARTUP_TIMEOUT_S = 30.0
+
+
+class Service:
+    """One running quaketag service (module docstring); a context manager."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        chain_processes: int = 1,
+        worker_config: WorkerConfig | None = None,
+        log_level: str = "warning",
+    ) -> None:
+        self.settings = settings
+        self.host = host
+        self.port = port
+        self.chain_processes = chain_processes
+        self.worker_config = worker_config or WorkerConfig.from_settings(settings)
+        self.log_level = log_level
+        self.engine = None
+        self.workers: Workers | None = None
+        self.zenoh: ZenohTransport | None = None
+        self.ingestor: Ingestor | None = None
+        self.app = None
+        self._pool: Executor | None = None
+        self._server = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def start(self) -> Service:
+        import uvicorn
+
+        try:
+            migrations.upgrade(self.settings.database_url)
+            log.info("database at schema revision %s", migrations.head_revision())
+            self.engine = make_engine(self.settings.database_url)
+            sessions = make_sessionmaker(self.engine)
+            if self.chain_processes > 0:
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.chain_processes,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=pool_init,
+                )
+                self._pool.submit(warm_up)  # the first event should not wait for imports
+            self.workers = Workers(sessions, self.worker_config, chain_executor=self._pool)
+            self.workers.start()
+            self.app = create_app(
+                self.settings, engine=self.engine, listeners=[self.workers.on_ingest]
+            )
+            self.ingestor = Ingestor(sessions, self.settings, self.app.state.notify_ingest)
+            self.zenoh = ZenohTransport(self.ingestor, service_zenoh_config(self.settings))
+            self.zenoh.start()
+            # proto IPPROTO_TCP: asyncio sets TCP_NODELAY only on sockets that say TCP, and
+            # without it every answer waits ~40 ms for a delayed ACK (Nagle)
+            family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+            sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.host, self.port))
+            self.port = sock.getsockname()[1]
+            config = uvicorn.Config(
+                self.app, log_level=self.log_level, lifespan="on", access_log=False
+            )
+            self._server = uvicorn.Server(config)
+            self._thread = threading.Thread(
+                target=self._server.run, kwargs={"sockets": [sock]}, name="uvicorn", daemon=True
+            )
+            self._thread.start()
+            deadline = time.monotonic() + STARTUP_TIMEOUT_S
+            while not self._server.started:
+                if not self._thread.is_alive() or time.monotonic() > deadline:
+                    raise RuntimeError(f"the HTTP server did not start on {self.url}")
+                time.sleep(0.02)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop everything that was started, newest first (module docstring)."""
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=15.0)
+            self._thread = None
+        self._server = None
+        if self.zenoh is not None:
+            self.zenoh.close()
+            self.zenoh = None
+        if self.workers is not None:
+            self.workers.stop()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self.engine is not None:
+            self.engine.dispose()
+            self.engine = None
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.stop()
+
+
+def run(service: Service, *, announce=print) -> int:
+    """Start ``service``, serve until SIGINT or SIGTERM, stop cleanly; exit status 0."""
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum, _frame) -> None:
+        received.append(signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.start()
+        settings = service.settings
+        announce(
+            f"quaketag serve: REST on {service.url} (OpenAPI {service.url}/docs), "
+            f"zenoh listening on {', '.join(settings.zenoh_listen)} "
+            f"(multicast scouting {'on' if settings.zenoh_multicast_scouting else 'off'}), "
+            f"database {_safe_url(settings.database_url)}"
+        )
+        while not stop.wait(0.5):
+            pass
+        name = signal.Signals(received[0]).name if received else "stop"
+        announce(f"quaketag serve: {name} received, shutting down")
+    finally:
+        service.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    announce("quaketag serve: stopped")
+    return 0
+
+
+def service_zenoh_config(settings: Settings):
+    """The service peer's zenoh config: the file, then the settings as ``insert_json5`` overrides.
+
+    With a config file, endpoints the settings do not set explicitly (env or
+    argument) stay the file's; without one the defaults apply
+    (listen ``tcp/127.0.0.1:7447``, connect nowhere).
+    """
+    explicit = settings.model_fields_set
+    has_file = settings.zenoh_config_file is not None
+    listen = settings.zenoh_listen if not has_file or "zenoh_listen" in explicit else None
+    connect = settings.zenoh_connect if not has_file or "zenoh_connect" in explicit else None
+    return zenoh_config(
+        config_file=settings.zenoh_config_file,
+        listen=listen,
+        connect=connect,
+        multicast_scouting=settings.zenoh_multicast_scouting,
+    )
+
+
+def _safe_url(url: str | None) -> str:
+    from sqlalchemy.engine import make_url
+
+    return "?" if url is None else make_url(url).render_as_string(hide_password=True)

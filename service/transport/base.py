@@ -1,0 +1,375 @@
+"""What every transport shares: the key layout, the ingest path, and the two small interfaces.
+
+Key expressions (zenoh keys; the memory transport uses the same strings)::
+
+    quaketag/v1/<building_id>/<floor>/<device_id>/chunk    one chunk frame (kind 1)
+    quaketag/v1/<building_id>/<floor>/<device_id>/noise    one noise frame (kind 2)
+    quaketag/v1/<building_id>/<floor>/<device_id>/status   query: what is stored
+
+The payload of ``chunk`` and ``noise`` is exactly one binary frame of
+:mod:`service.wire`; the attachment carries the device's token (UTF-8), the
+one ``POST /v1/devices`` returned. ``status`` is the acknowledgement of a
+fire-and-forget transport: a query with the token as attachment is answered
+with a JSON :meth:`Ingestor.status` document (stored seqs as ranges, whether a
+noise window is stored, the device's latest refusals).
+
+:class:`Ingestor` is the one ingest path of a message transport: token,
+key and frame checks, then :func:`service.store.repository.store_chunks` /
+``store_noise`` and the app's ingest listeners, i.e. the same store calls and
+the same listener list as ``POST /v1/ingest/*``, so durability (committed
+before the listeners hear of it) and idempotency by ``(device_id, seq)`` are
+the HTTP path's.
+
+Server side a transport is a :class:`Source` (``start``/``close``) that hands
+each message to an :class:`Ingestor`; client side a :class:`Sender` that
+delivers frames of registered devices and confirms what was stored. The
+implementations are picked by name (:func:`service.transport.open_sender`):
+``memory`` (tests, no broker), ``zenoh``, ``http``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter, OrderedDict, deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from pipeline.contract import ID_PATTERN
+from service import wire
+from service.errors import (
+    BadRequest,
+    Forbidden,
+    PayloadTooLarge,
+    ServiceError,
+    Unauthorized,
+    WireError,
+)
+from service.settings import Settings
+from service.store import repository
+from service.store.db import session_scope
+from service.store.models import Device
+from service.wire import Frame, FrameKind
+
+log = logging.getLogger(__name__)
+
+KEY_PREFIX = "quaketag/v1"
+CHUNK, NOISE, STATUS = "chunk", "noise", "status"
+CHUNK_SUBSCRIPTION = f"{KEY_PREFIX}/*/*/*/{CHUNK}"
+NOISE_SUBSCRIPTION = f"{KEY_PREFIX}/*/*/*/{NOISE}"
+STATUS_QUERYABLE = f"{KEY_PREFIX}/*/*/*/{STATUS}"
+
+REJECTIONS_KEPT = 32
+"""Refusals remembered per device (in memory) for the ``status`` answer."""
+
+REJECTIONS_DEVICES = 10_000
+"""Devices whose refusals are remembered (keys name any device id: the oldest are forgotten)."""
+
+REFUSAL_LOG_INTERVAL_S = 10.0
+"""At most one log line per refusal code in this interval; the rest are counted."""
+
+KINDS = {CHUNK: FrameKind.CHUNK, NOISE: FrameKind.NOISE}
+
+
+@dataclass(frozen=True)
+class DataKey:
+    """A parsed key: ``quaketag/v1/<building_id>/<floor>/<device_id>/<what>``."""
+
+    building_id: str
+    floor: int
+    device_id: str
+    what: str
+
+    def __str__(self) -> str:
+        return device_key(self.building_id, self.floor, self.device_id, self.what)
+
+
+def device_key(building_id: str, floor: int, device_id: str, what: str) -> str:
+    """The key of one device's ``chunk``, ``noise`` or ``status``."""
+    if what not in (CHUNK, NOISE, STATUS):
+        raise ValueError(f"key suffix {what!r} is not one of chunk, noise, status")
+    return f"{KEY_PREFIX}/{building_id}/{int(floor)}/{device_id}/{what}"
+
+
+def parse_key(key: str) -> DataKey:
+    """Split a key; :class:`BadRequest` naming the part that is wrong."""
+    parts = str(key).split("/")
+    if len(parts) != 6 or "/".join(parts[:2]) != KEY_PREFIX:
+        raise BadRequest(
+            f"key {key!r} is not {KEY_PREFIX}/<building_id>/<floor>/<device_id>/<chunk|noise>",
+            code="bad_key",
+        )
+    _, _, building_id, floor, device_id, what = parts
+    if not ID_PATTERN.match(building_id) or not ID_PATTERN.match(device_id):
+        raise BadRequest(f"key {key!r}: ids must be [A-Za-z0-9._-]{{1,64}}", code="bad_key")
+    if not floor.isdigit() or len(floor) > 4:
+        raise BadRequest(f"key {key!r}: floor {floor!r} is not a number 0..9999", code="bad_key")
+    if what not in (CHUNK, NOISE, STATUS):
+        raise BadRequest(f"key {key!r}: suffix {what!r} is not chunk, noise or status")
+    return DataKey(building_id, int(floor), device_id, what)
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What the workers need of a device, copied out of the ORM row (safe across threads)."""
+
+    device_id: str
+    building_id: str
+    floor: int
+    nominal_rate_hz: float
+
+    @classmethod
+    def of(cls, device: Device) -> DeviceInfo:
+        return cls(device.device_id, device.building_id, device.floor, device.nominal_rate_hz)
+
+
+IngestNotify = Callable[[Device, Sequence[Frame]], None]
+"""The app's ``notify_ingest``: called after commit with newly stored frames."""
+
+
+@dataclass
+class IngestOutcome:
+    """What happened to one message: stored, a resend, or refused (``error``)."""
+
+    key: str
+    kind: str
+    device_id: str | None = None
+    seq: int | None = None
+    accepted: list[int] = field(default_factory=list)
+    duplicate: list[int] = field(default_factory=list)
+    conflicting: list[int] = field(default_factory=list)
+    error: ServiceError | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and not self.conflicting
+
+
+def seq_ranges(seqs: Iterable[int]) -> list[list[int]]:
+    """Sorted seqs as inclusive ``[first, last]`` runs: ``[0, 1, 2, 5]`` -> ``[[0, 2], [5, 5]]``."""
+    runs: list[list[int]] = []
+    for seq in sorted(set(seqs)):
+        if runs and seq == runs[-1][1] + 1:
+            runs[-1][1] = seq
+        else:
+            runs.append([seq, seq])
+    return runs
+
+
+def expand_ranges(runs: Iterable[Sequence[int]]) -> set[int]:
+    """The inverse of :func:`seq_ranges`."""
+    out: set[int] = set()
+    for first, last in runs:
+        out.update(range(int(first), int(last) + 1))
+    return out
+
+
+class Ingestor:
+    """Checks, stores and announces messages of a message transport (module docstring).
+
+    ``notify`` is the app's ``notify_ingest`` (the HTTP routes' listener
+    list); ``now_ns`` the server clock for the future-skew check. Thread-safe:
+    every call opens its own session.
+    """
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        settings: Settings,
+        notify: IngestNotify | None = None,
+        *,
+        now_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.sessions = sessions
+        self.settings = settings
+        self.notify = notify
+        self.now_ns = now_ns
+        self._lock = threading.Lock()
+        self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
+        self._logged: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter()
+        """Messages by outcome: ``stored``, ``duplicate``, ``conflict`` or the refusal's code."""
+
+    # ----------------------------------------------------------------- ingest
+
+    def handle(self, key: str, payload: bytes, token: str | None) -> IngestOutcome:
+        """Ingest one message; never raises for bad input (the outcome says what went wrong)."""
+        outcome = IngestOutcome(key=str(key), kind="?")
+        try:
+            self._ingest(outcome, str(key), payload, token)
+        except ServiceError as exc:
+            outcome.error = exc
+            self._refused(outcome, exc)
+        except ValueError as exc:  # a bug-free path raises ServiceErrors; be safe anyway
+            outcome.error = WireError(str(exc))
+            self._refused(outcome, outcome.error)
+        return outcome
+
+    def _ingest(self, outcome: IngestOutcome, key: str, payload: bytes, token: str | None) -> None:
+        limit = self.settings.max_request_bytes
+        if len(payload) > limit:
+            raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {limit} bytes")
+        where = parse_key(key)
+        outcome.kind = where.what
+        outcome.device_id = where.device_id
+        if where.what not in KINDS:
+            raise BadRequest(f"key {key!r}: data goes to .../chunk or .../noise", code="bad_key")
+        kind = KINDS[where.what]
+        max_samples = (
+            self.settings.max_samples_per_chunk
+            if kind is FrameKind.CHUNK
+            else self.settings.max_noise_samples
+        )
+        with session_scope(self.sessions) as session:
+            device = self._authorise(session, where, token)
+            frame = wire.decode_frame(payload, max_samples=max_samples)
+            outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
+            if frame.kind is not kind:
+                raise WireError(
+                    f"a {frame.kind.name.lower()} frame was published on a {where.what} key",
+                    code="bad_kind",
+                )
+            if frame.device_id != device.device_id:
+                raise Forbidden(
+                    f"frame names device {frame.device_id!r}; the key and token are for "
+                    f"{device.device_id!r}",
+                    code="device_mismatch",
+                )
+            wire.check_stamp_range(
+                [frame],
+                now_ns=self.now_ns(),
+                max_future_skew_s=self.settings.max_future_skew_s,
+                max_past_age_s=self.settings.max_past_age_s,
+            )
+            if kind is FrameKind.CHUNK:
+                report = repository.store_chunks(session, device.device_id, [frame])
+                outcome.accepted = report.accepted
+                outcome.duplicate = report.duplicate
+                outcome.conflicting = [r.seq for r in report.rejected]
+                fresh = report.accepted_frames
+                for rejected in report.rejected:
+                    self._remember(
+                        device.device_id, where.what, "conflict", rejected.reason, rejected.seq
+                    )
+            else:
+                repository.store_noise(session, device.device_id, frame)
+                fresh = [frame]
+        with self._lock:
+            if outcome.accepted or kind is FrameKind.NOISE:
+                self.counts["stored"] += 1
+            elif outcome.duplicate:
+                self.counts["duplicate"] += 1
+            else:
+                self.counts["conflict"] += 1
+        if fresh and self.notify is not None:
+            self.notify(device, fresh)
+
+    def _authorise(self, session: Session, where: DataKey, token: str | None) -> Device:
+        """The token's device, which must be the key's device, building and floor."""
+        if not token:
+            raise Unauthorized("the attachment must carry the device token", code="missing_token")
+        device = repository.device_for_token(session, token)
+        if device is None:
+            raise Unauthorized("the device token is unknown or was rotated", code="invalid_token")
+        registered = (device.building_id, device.floor, device.device_id)
+        if registered != (where.building_id, where.floor, where.device_id):
+            raise Forbidden(
+                f"key {where} does not match the token's device "
+                f"({device.building_id}/{device.floor}/{device.device_id})",
+                code="key_mismatch",
+            )
+        return device
+
+    def _refused(self, outcome: IngestOutcome, exc: ServiceError) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts[exc.code] += 1
+            # a flood of bad messages must not flood the log: one line per code per interval
+            last = self._logged.get(exc.code, -math.inf)
+            quiet = now - last < REFUSAL_LOG_INTERVAL_S
+            if not quiet:
+                self._logged[exc.code] = now
+                suppressed, self._suppressed[exc.code] = self._suppressed[exc.code], 0
+            else:
+                self._suppressed[exc.code] += 1
+        if not quiet:
+            more = f" (+{suppressed} more like it)" if suppressed else ""
+            log.warning("refused %s: %s (%s)%s", outcome.key, exc.detail, exc.code, more)
+        if outcome.device_id is not None:
+            self._remember(outcome.device_id, outcome.kind, exc.code, str(exc.detail), outcome.seq)
+
+    def _remember(
+        self, device_id: str, kind: str, code: str, detail: str, seq: int | None = None
+    ) -> None:
+        entry = {"kind": kind, "code": code, "detail": detail[:500], "seq": seq}
+        with self._lock:
+            kept = self._rejections.pop(device_id, None) or deque(maxlen=REJECTIONS_KEPT)
+            kept.append(entry)
+            self._rejections[device_id] = kept  # most recent last
+            while len(self._rejections) > REJECTIONS_DEVICES:
+                self._rejections.popitem(last=False)
+
+    # ----------------------------------------------------------------- status
+
+    def status(self, key: str, token: str | None) -> dict[str, Any]:
+        """The ``status`` answer of a device; raises :class:`ServiceError` for a bad token/key."""
+        where = parse_key(key)
+        with session_scope(self.sessions) as session:
+            device = self._authorise(session, where, token)
+            seqs = repository.stored_seqs(session, device.device_id)
+            noise = repository.latest_noise_profile(session, device.device_id) is not None
+        with self._lock:
+            rejected = list(self._rejections.get(device.device_id, ()))
+        return {
+            "device_id": device.device_id,
+            "n_stored": len(seqs),
+            "stored_seqs": seq_ranges(seqs),
+            "noise_stored": noise,
+            "rejected": rejected,
+        }
+
+
+class Source(Protocol):
+    """Server side of a message transport: delivers messages to an :class:`Ingestor`."""
+
+    def start(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class DeviceRef:
+    """A registered device as a sender knows it: where it is and its token."""
+
+    device_id: str
+    building_id: str
+    floor: int
+    token: str
+
+
+class DeliveryError(RuntimeError):
+    """A sender could not get data accepted; the message says what and why."""
+
+
+class Sender(Protocol):
+    """Client side of a transport: what the replay needs."""
+
+    def send_noise(self, device: DeviceRef, frame: Frame) -> None: ...
+
+    def send_chunks(self, device: DeviceRef, frames: Sequence[Frame]) -> None: ...
+
+    def confirm(self, device: DeviceRef, seqs: set[int], *, timeout_s: float) -> set[int]:
+        """The seqs of ``seqs`` not (yet) stored after waiting up to ``timeout_s``."""
+        ...
+
+    def refusals(self, device: DeviceRef) -> list[dict]:
+        """The device's latest refusals the service reported (``{kind, code, detail}``)."""
+        ...
+
+    def close(self) -> None: ...

@@ -1,0 +1,270 @@
+"""The zenoh transport: phones publish frames, ``quaketag serve`` subscribes and answers status.
+
+Configuration follows zenoh-python's examples: a :class:`zenoh.Config` from
+a JSON5 file (``QUAKETAG_ZENOH_CONFIG_FILE``, else the ``ZENOH_CONFIG``
+environment variable, else the defaults), then ``insert_json5`` overrides for
+the mode, the listen and connect endpoints and multicast scouting (off
+unless asked for, so tests and demos stay on loopback).
+
+Server (:class:`ZenohTransport`): a peer that listens on the settings'
+endpoints and declares
+
+- two subscribers, ``quaketag/v1/*/*/*/chunk`` and ``.../noise``, each with a
+  bounded FIFO channel (:data:`CHANNEL_CAPACITY` samples) drained by its own
+  thread into :meth:`Ingestor.handle`. A full channel blocks zenoh's receive
+  path, so a publisher using ``CongestionControl.BLOCK`` slows down instead of
+  losing data: back-pressure from the database to the phone;
+- a queryable ``quaketag/v1/*/*/*/status``: the query's attachment is the
+  device token; the reply is the JSON of :meth:`Ingestor.status`, or a
+  reply error with ``{"code", "detail"}`` for a bad key or token.
+
+Refused messages (bad token, key not the token's device, bad frame, stamps
+out of range) are logged, counted and stored nowhere.
+
+Client (:class:`ZenohSender`): a peer that connects to the service, one
+publisher per key with ``CongestionControl.BLOCK`` and
+``Reliability.RELIABLE``, and confirmation by polling ``status``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+from service import wire
+from service.errors import ServiceError
+from service.transport.base import (
+    CHUNK,
+    CHUNK_SUBSCRIPTION,
+    NOISE,
+    NOISE_SUBSCRIPTION,
+    STATUS,
+    STATUS_QUERYABLE,
+    DeliveryError,
+    DeviceRef,
+    Ingestor,
+    device_key,
+    expand_ranges,
+)
+from service.wire import Frame
+
+log = logging.getLogger(__name__)
+
+CHANNEL_CAPACITY = 256
+"""Samples a subscriber's FIFO channel holds before zenoh's receive path blocks."""
+
+MATCH_TIMEOUT_S = 10.0
+"""How long a sender waits for the service's subscriber before its first put."""
+
+QUERY_TIMEOUT_S = 5.0
+"""Timeout of one ``status`` query."""
+
+
+def zenoh_config(
+    *,
+    config_file: str | Path | None = None,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    multicast_scouting: bool = False,
+    mode: str = "peer",
+) -> zenoh.Config:
+    """A zenoh config: file (or ``ZENOH_CONFIG``) first, then these overrides.
+
+    ``listen``/``connect`` of ``None`` keep the file's endpoints; a list
+    (also empty) replaces them.
+    """
+    if config_file is not None:
+        config = zenoh.Config.from_file(str(config_file))
+    elif os.environ.get("ZENOH_CONFIG"):
+        config = zenoh.Config.from_env()
+    else:
+        config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    return config
+
+
+def _text(zbytes) -> str | None:
+    return None if zbytes is None else zbytes.to_bytes().decode("utf-8", "replace")
+
+
+class ZenohTransport:
+    """Server side: subscribers and the status queryable on one zenoh session."""
+
+    def __init__(
+        self, ingestor: Ingestor, config: zenoh.Config, *, capacity: int = CHANNEL_CAPACITY
+    ) -> None:
+        self.ingestor = ingestor
+        self.config = config
+        self.capacity = capacity
+        self.session: zenoh.Session | None = None
+        self._subscribers: list = []
+        self._threads: list[threading.Thread] = []
+        self._queryable = None
+
+    def start(self) -> None:
+        """Open the session (listening) and declare the subscribers and the queryable."""
+        self.session = zenoh.open(self.config)
+        for key in (CHUNK_SUBSCRIPTION, NOISE_SUBSCRIPTION):
+            sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.capacity))
+            thread = threading.Thread(
+                target=self._drain, args=(sub,), name=f"zenoh-{key.rsplit('/', 1)[1]}", daemon=True
+            )
+            self._subscribers.append(sub)
+            self._threads.append(thread)
+            thread.start()
+        self._queryable = self.session.declare_queryable(STATUS_QUERYABLE, self._on_query)
+        log.info(
+            "zenoh: listening, subscribed to %s and %s", CHUNK_SUBSCRIPTION, NOISE_SUBSCRIPTION
+        )
+
+    def _drain(self, subscriber) -> None:
+        # iteration ends when the subscriber is undeclared or the session closes
+        for sample in subscriber:
+            try:
+                self.ingestor.handle(
+                    str(sample.key_expr), sample.payload.to_bytes(), _text(sample.attachment)
+                )
+            except Exception:  # a bug must not stop the subscriber
+                log.exception("zenoh: ingest of %s failed", sample.key_expr)
+
+    def _on_query(self, query) -> None:
+        key = str(query.key_expr)
+        try:
+            status = self.ingestor.status(key, _text(query.attachment))
+        except ServiceError as exc:
+            query.reply_err(json.dumps({"code": exc.code, "detail": str(exc.detail)}))
+            return
+        except Exception:
+            log.exception("zenoh: status query %s failed", key)
+            query.reply_err(json.dumps({"code": "internal_error", "detail": "status failed"}))
+            return
+        query.reply(key, json.dumps(status))
+
+    def close(self) -> None:
+        """Undeclare everything, let the drain threads finish, close the session."""
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:  # already closed
+                pass
+        for thread in self._threads:
+            thread.join(timeout=10.0)
+            if thread.is_alive():
+                log.warning("zenoh: %s did not finish within 10 s", thread.name)
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception:
+                pass
+        if self.session is not None:
+            self.session.close()
+        self._subscribers, self._threads, self._queryable, self.session = [], [], None, None
+
+
+class ZenohSender:
+    """Client side: publishes frames (BLOCK, RELIABLE) and confirms through ``status``."""
+
+    def __init__(self, connect: Sequence[str], *, config_file: str | Path | None = None) -> None:
+        self.connect = list(connect)
+        # a replaying client only connects: it listens nowhere
+        self.session = zenoh.open(zenoh_config(config_file=config_file, listen=[], connect=connect))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._refusals: dict[str, list[dict]] = {}
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            deadline = time.monotonic() + MATCH_TIMEOUT_S
+            while not pub.matching_status.matching:
+                if time.monotonic() > deadline:
+                    pub.undeclare()
+                    raise DeliveryError(
+                        f"no quaketag service subscribes to {key} after {MATCH_TIMEOUT_S:.0f} s "
+                        f"(is `quaketag serve` running and listening on {self.connect}?)"
+                    )
+                time.sleep(0.01)
+            self._publishers[key] = pub
+        return pub
+
+    def _put(self, device: DeviceRef, what: str, frame: Frame) -> None:
+        key = device_key(device.building_id, device.floor, device.device_id, what)
+        self._publisher(key).put(wire.encode_frame(frame), attachment=device.token.encode())
+
+    def send_noise(self, device: DeviceRef, frame: Frame) -> None:
+        self._put(device, NOISE, frame)
+
+    def send_chunks(self, device: DeviceRef, frames: Sequence[Frame]) -> None:
+        for frame in frames:
+            self._put(device, CHUNK, frame)
+
+    def status(self, device: DeviceRef) -> dict:
+        """One ``status`` query; :class:`DeliveryError` for a refusal or no answer."""
+        key = device_key(device.building_id, device.floor, device.device_id, STATUS)
+        replies = self.session.get(key, attachment=device.token.encode(), timeout=QUERY_TIMEOUT_S)
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            try:
+                err = json.loads(reply.err.payload.to_bytes())
+            except ValueError:
+                err = {"code": "?", "detail": _text(reply.err.payload)}
+            raise DeliveryError(f"{key}: status refused ({err['code']}): {err['detail']}")
+        raise DeliveryError(f"{key}: no status answer within {QUERY_TIMEOUT_S:.0f} s")
+
+    def confirm(self, device: DeviceRef, seqs: set[int], *, timeout_s: float = 30.0) -> set[int]:
+        """Poll ``status`` until every seq is stored, or nothing new arrived for ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        stored_before = -1
+        missing = set(seqs)
+        while True:
+            status = self.status(device)
+            self._refusals[device.device_id] = status.get("rejected", [])
+            conflicts = sorted(
+                {r["seq"] for r in self._refusals[device.device_id] if r.get("code") == "conflict"}
+                & set(seqs)
+            )
+            if conflicts:
+                raise DeliveryError(
+                    f"{device.device_id}: {len(conflicts)} chunk(s) (seq {conflicts[0]}, ...) are "
+                    "stored with another payload; a folder replayed twice into one database "
+                    "differs by its time shift: use a fresh database"
+                )
+            missing = set(seqs) - expand_ranges(status["stored_seqs"])
+            if not missing:
+                return missing
+            if status["n_stored"] > stored_before:  # progress: the service is still storing
+                stored_before = status["n_stored"]
+                deadline = time.monotonic() + timeout_s
+            elif time.monotonic() > deadline:
+                return missing
+            time.sleep(0.05)
+
+    def refusals(self, device: DeviceRef) -> list[dict]:
+        """The device's latest refusals the service reported in ``status``."""
+        return self._refusals.get(device.device_id, [])
+
+    def close(self) -> None:
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        self.session.close()

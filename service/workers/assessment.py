@@ -1,0 +1,103 @@
+"""An event's assessment: stored chunks to a :class:`pipeline.io.FolderReading`, then the chain.
+
+:func:`load_reading` rebuilds what :func:`pipeline.io.read_folder` would read
+from a folder of the building's recordings, restricted to the event window:
+the building's CONTRACT §2 document, and per registered device its CONTRACT §1
+metadata and the samples of its stored chunks in seq order (the phone's write
+order, repeated or backwards stamps kept, CONTRACT §1) whose stamps lie in
+the window. Recordings are sorted by device id, as ``read_folder`` sorts by
+stem. A device without data in the window is a failure entry, as an
+unreadable file is.
+
+:func:`run_chain` is what runs in the process pool: :func:`pipeline.chain.assess`
+on that reading (a few seconds per building, off the event loop and the
+worker thread).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from pipeline import io
+from pipeline.units import NS_PER_S
+from service.store import repository
+from service.wire import decode_payload
+
+
+def load_reading(
+    session: Session, building_id: str, start_ns: int, end_ns: int
+) -> io.FolderReading:
+    """The building's stored data of ``[start_ns, end_ns]`` as the chain's input."""
+    row = repository.get_building(session, building_id)
+    if row is None:
+        raise ValueError(f"building {building_id!r} is not registered")
+    building = io.Building.from_dict(row.doc)
+    recordings: list[io.PhoneRecording] = []
+    failures: list[tuple[str, str]] = []
+    for device in repository.devices_of_building(session, building_id):
+        chunks = repository.chunks_in_range(session, device.device_id, start_ns, end_ns)
+        if not chunks:
+            failures.append((device.device_id, "no data stored in the event window"))
+            continue
+        stamps, samples = [], []
+        for chunk in chunks:
+            time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
+            keep = (time_ns >= start_ns) & (time_ns <= end_ns)
+            stamps.append(time_ns[keep])
+            samples.append(acc[keep])
+        time_ns = np.concatenate(stamps)
+        if time_ns.size < 2:
+            failures.append((device.device_id, "fewer than 2 samples in the event window"))
+            continue
+        try:
+            metadata = io.PhoneMetadata.from_dict(
+                device.doc,
+                device.device_id,
+                n_stories=building.n_stories,
+                building_id=building.building_id,
+            )
+        except ValueError as exc:
+            failures.append((device.device_id, str(exc)))
+            continue
+        time_s = time_ns.astype(np.float64) / NS_PER_S
+        acc_m_s2 = np.concatenate(samples).astype(np.float64)
+        time_s.setflags(write=False)
+        acc_m_s2.setflags(write=False)
+        recordings.append(io.PhoneRecording(metadata, time_s, acc_m_s2, "contract"))
+    recordings.sort(key=lambda r: r.device_id)
+    return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)))
+
+
+def run_chain(reading: io.FolderReading, config: dict[str, Any]) -> dict[str, Any]:
+    """:func:`pipeline.chain.assess` (imported here, so a spawned worker imports it once)."""
+    from pipeline.chain import assess
+
+    return assess(reading, config)
+
+
+POOL_TORCH_THREADS = 1
+"""Intra-op threads of torch (the chain's LSTM slip step) in a chain pool process.
+
+The service's own threads (HTTP, zenoh, workers) need CPU while the chain
+runs; with torch's default of one OpenMP thread per core on a busy 2-core
+machine the spinning threads made one LSTM call take 22 s instead of 0.04 s.
+"""
+
+
+def pool_init() -> None:
+    """Initializer of a chain pool process: few torch threads, the chain imported."""
+    try:
+        import torch
+
+        torch.set_num_threads(POOL_TORCH_THREADS)
+    except ImportError:  # the chain runs without torch when the slip step does not need it
+        pass
+    import pipeline.chain  # noqa: F401
+
+
+def warm_up() -> bool:
+    """A no-op job: makes the pool start its process (and run :func:`pool_init`) now."""
+    return True

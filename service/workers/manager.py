@@ -1,0 +1,312 @@
+"""The per-building workers of ``quaketag serve``: one queue, one thread, a pool for the chain.
+
+Data flow::
+
+    ingest (HTTP route / zenoh / memory) --commit--> listener on_ingest()
+        --queue--> worker thread: BuildingWorker.add_chunks()/add_noise(), step()
+        --AssessmentJob--> job thread: load_reading() from the store
+        --> chain pool: pipeline.chain.assess()  (a process pool in serve)
+        --> save_assessment() (event + assessment, one transaction) --queue--> worker thread
+
+- :meth:`Workers.on_ingest` is the ingest listener (``create_app(listeners=...)``):
+  it copies the device's fields and puts the frames on a bounded queue
+  (:data:`QUEUE_SIZE` messages). When the queue stays full for
+  :data:`QUEUE_PUT_TIMEOUT_S` the message is dropped for detection only (the
+  data is stored already) and counted in ``dropped``.
+- The worker thread is the only one that touches the building states; it
+  wakes at least every ``tick_s`` (wall) for the wall-clock rules.
+- One job thread runs assessments one after another; the chain itself runs in
+  ``chain_executor`` (``None``: in the job thread), so neither the API nor
+  ingest waits for it.
+- Database writes of the workers: ``open_event`` when a coincidence qualifies,
+  ``update_event(end_time, status="closed")`` at its end, ``save_assessment``
+  (``assessed``) or ``update_event(status="failed")`` after the chain.
+
+For tests, :meth:`Workers.drain` and :meth:`Workers.tick` drive everything
+synchronously in the caller's thread (no thread started, jobs run inline) with
+an injected clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from pipeline.units import NS_PER_S
+from service.store import repository
+from service.store.db import session_scope
+from service.store.models import Device
+from service.transport.base import DeviceInfo
+from service.wire import Frame, FrameKind
+from service.workers.assessment import load_reading, run_chain
+from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
+
+log = logging.getLogger(__name__)
+
+QUEUE_SIZE = 10_000
+"""Messages (one per stored request or zenoh sample) waiting for the worker thread."""
+
+QUEUE_PUT_TIMEOUT_S = 1.0
+"""How long an ingest thread waits on a full queue before the message skips detection."""
+
+AssessFn = Callable[[Any, dict[str, Any]], dict[str, Any]]
+
+
+def _utc(ns: int) -> datetime:
+    return datetime.fromtimestamp(ns / NS_PER_S, tz=UTC)
+
+
+class Workers:
+    """All building workers of one service (module docstring)."""
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        config: WorkerConfig,
+        *,
+        chain_executor: Executor | None = None,
+        assess_fn: AssessFn = run_chain,
+        clock: Callable[[], float] = time.monotonic,
+        tick_s: float = 0.25,
+    ) -> None:
+        self.sessions = sessions
+        self.config = config
+        self.chain_executor = chain_executor
+        self.assess_fn = assess_fn
+        self.clock = clock
+        self.tick_s = tick_s
+        self.buildings: dict[str, BuildingWorker] = {}
+        self.counts: Counter[str] = Counter()
+        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
+        self._thread: threading.Thread | None = None
+        self._jobs: ThreadPoolExecutor | None = None
+        self._stopping = threading.Event()
+        self._idle = threading.Condition()
+        self._busy = 0
+
+    # ---------------------------------------------------------------- listener
+
+    def on_ingest(self, device: Device, frames: Sequence[Frame]) -> None:
+        """The ingest listener: newly stored frames of one device, after commit."""
+        if not frames:
+            return
+        item = ("data", DeviceInfo.of(device), list(frames))
+        try:
+            self._queue.put(item, timeout=QUEUE_PUT_TIMEOUT_S)
+        except queue.Full:
+            self.counts["dropped"] += 1
+            log.warning(
+                "worker queue full: %d frame(s) of %s skip detection (they are stored)",
+                len(frames),
+                device.device_id,
+            )
+
+    # ---------------------------------------------------------------- running
+
+    def start(self) -> None:
+        """Start the worker thread and the job thread."""
+        self._jobs = ThreadPoolExecutor(max_workers=1, thread_name_prefix="assess")
+        self._thread = threading.Thread(target=self._run, name="workers", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """Process what is queued, wait up to ``timeout_s`` for running assessments, stop."""
+        if self._thread is None:
+            return
+        self._stopping.set()
+        self._thread.join(timeout=timeout_s)
+        if self._jobs is not None:
+            self._jobs.shutdown(wait=True, cancel_futures=True)
+        self._thread = None
+        open_events = [b.building_id for b in self.buildings.values() if b.event is not None]
+        if open_events:
+            log.warning("stopped with open events in %s (they stay open in the store)", open_events)
+
+    def _run(self) -> None:
+        next_tick = self.clock()
+        while True:
+            timeout = max(0.0, next_tick - self.clock())
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._handle(item)
+                continue_draining = True
+                while continue_draining:  # a burst: take all that is there before stepping
+                    try:
+                        self._handle(self._queue.get_nowait())
+                    except queue.Empty:
+                        continue_draining = False
+            now = self.clock()
+            if now >= next_tick or item is not None:
+                self._step_all(now)
+                next_tick = now + self.tick_s
+            if self._stopping.is_set() and self._queue.empty():
+                with self._idle:
+                    if self._busy == 0:
+                        return
+                self._idle_wait()
+
+    def _idle_wait(self) -> None:
+        with self._idle:
+            self._idle.wait(timeout=self.tick_s)
+
+    def drain(self) -> None:
+        """Synchronous mode: handle every queued message now."""
+        while True:
+            try:
+                self._handle(self._queue.get_nowait())
+            except queue.Empty:
+                return
+
+    def tick(self) -> None:
+        """Synchronous mode: handle queued messages, then one step of every building."""
+        self.drain()
+        self._step_all(self.clock())
+        self.drain()  # outcomes of jobs that ran inline
+
+    # ---------------------------------------------------------------- handling
+
+    def _handle(self, item: tuple) -> None:
+        kind = item[0]
+        try:
+            if kind == "data":
+                self._data(item[1], item[2])
+            elif kind == "done":
+                _, building_id, event_id, ok = item
+                worker = self.buildings.get(building_id)
+                if worker is not None:
+                    worker.assessment_done(event_id, ok, self.clock())
+        except Exception:
+            log.exception("worker: handling %s failed", kind)
+
+    def _worker(self, building_id: str) -> BuildingWorker:
+        worker = self.buildings.get(building_id)
+        if worker is None:
+            worker = BuildingWorker(building_id, self.config, _StorePort(self, building_id))
+            self.buildings[building_id] = worker
+        return worker
+
+    def _data(self, info: DeviceInfo, frames: list[Frame]) -> None:
+        worker = self._worker(info.building_id)
+        fresh = info.device_id not in worker.devices
+        stream = worker.stream(info)
+        if frames[0].kind is FrameKind.NOISE:
+            worker.add_noise(info, frames[-1])
+            self.counts["noise"] += 1
+            return
+        if fresh and stream.detector.noise_energy is None:
+            self._load_noise(stream)
+        worker.add_chunks(info, frames, self.clock())
+        self.counts["chunks"] += len(frames)
+
+    def _load_noise(self, stream) -> None:
+        with session_scope(self.sessions) as session:
+            profile = repository.latest_noise_profile(session, stream.info.device_id)
+        if profile is None:
+            log.debug("%s: no noise window stored yet; detector warms up", stream.info.device_id)
+            return
+        stream.set_noise(
+            (
+                (profile.mean_x_m_s2, profile.mean_y_m_s2, profile.mean_z_m_s2),
+                (profile.std_x_m_s2, profile.std_y_m_s2, profile.std_z_m_s2),
+            )
+        )
+
+    def _step_all(self, now: float) -> None:
+        for building_id, worker in list(self.buildings.items()):
+            try:
+                worker.step(now)
+            except Exception:
+                log.exception("worker: step of %s failed", building_id)
+            if worker.finished:
+                del self.buildings[building_id]
+
+    # ---------------------------------------------------------------- jobs
+
+    def submit(self, job: AssessmentJob) -> None:
+        with self._idle:
+            self._busy += 1
+        if self._jobs is None:  # synchronous mode
+            self._run_job(job)
+        else:
+            self._jobs.submit(self._run_job, job)
+
+    def _run_job(self, job: AssessmentJob) -> None:
+        ok = False
+        try:
+            with session_scope(self.sessions) as session:
+                reading = load_reading(session, job.building_id, job.start_ns, job.end_ns)
+            result = self._chain(reading)
+            with session_scope(self.sessions) as session:
+                _, assessment = repository.save_assessment(
+                    session, job.building_id, result, event_id=job.event_id
+                )
+            ok = True
+            self.counts["assessments"] += 1
+            log.info(
+                "%s: event %s assessed (run %d): tag %s, max peak IDR %s",
+                job.building_id,
+                job.event_id,
+                job.attempt,
+                assessment.tag,
+                assessment.max_peak_idr,
+            )
+        except Exception:
+            self.counts["failed_assessments"] += 1
+            log.exception("%s: assessment of event %s failed", job.building_id, job.event_id)
+            try:
+                with session_scope(self.sessions) as session:
+                    repository.update_event(session, job.event_id, status="failed")
+            except Exception:
+                log.exception("could not mark event %s failed", job.event_id)
+        finally:
+            self._queue.put(("done", job.building_id, job.event_id, ok))
+            with self._idle:
+                self._busy -= 1
+                self._idle.notify_all()
+
+    def _chain(self, reading) -> dict[str, Any]:
+        config = self.config.chain_config
+        pool = self.chain_executor
+        if pool is not None:
+            try:
+                return pool.submit(self.assess_fn, reading, config).result()
+            except BrokenProcessPool:
+                # degrade loudly: a crashed pool process must not stop the assessments
+                log.error(
+                    "the chain's process pool broke; this and later assessments run in the "
+                    "workers' job thread"
+                )
+                self.chain_executor = None
+        return self.assess_fn(reading, config)
+
+
+class _StorePort:
+    """A building worker's :class:`~service.workers.building.Port` onto the store and jobs."""
+
+    def __init__(self, workers: Workers, building_id: str) -> None:
+        self.workers = workers
+        self.building_id = building_id
+
+    def open_event(self, building_id: str, start_ns: int) -> int:
+        with session_scope(self.workers.sessions) as session:
+            return repository.open_event(session, building_id, _utc(start_ns)).id
+
+    def close_event(self, event_id: int, end_ns: int) -> None:
+        with session_scope(self.workers.sessions) as session:
+            repository.update_event(session, event_id, end_time=_utc(end_ns), status="closed")
+
+    def submit(self, job: AssessmentJob) -> None:
+        self.workers.submit(job)

@@ -1,0 +1,153 @@
+"""End to end: a simulated building replayed into a running service gives the direct answer.
+
+One small simulated building (``demo-4story.json``, a stochastic ground
+motion, 2 phones per floor) is assessed directly with
+:func:`pipeline.chain.assess_folder`, then replayed at ``--speed max`` into a
+:class:`service.serve.Service` (uvicorn, zenoh peer, workers, store on free
+loopback ports): over HTTP and over zenoh on SQLite, and over zenoh on
+PostgreSQL. The workers must detect the event, end it, assess it, and
+``GET /v1/buildings/{id}/assessment`` must return a CONTRACT §3 document with
+the direct tag and story drifts within 1 %.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from importlib import resources
+
+import httpx
+import pytest
+
+from clients.replay import replay
+from clients.sim import groundmotion, scenario
+from pipeline.chain import assess_folder
+from pipeline.units import G_TO_M_S2
+from service.demo import free_port
+from service.serve import Service
+from service.settings import Settings
+from service.workers.assessment import POOL_TORCH_THREADS
+from tests.service.helpers import ADMIN_KEY
+
+ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z$")
+ASSESSMENT_TIMEOUT_S = 90.0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The chain's torch work on one thread here, as in the service's chain pool.
+
+    The same thread count on both sides keeps the LSTM's sums the same; and two
+    OpenMP threads on a busy 2-core machine spin for seconds per call.
+    """
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(POOL_TORCH_THREADS)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def sim_folder(tmp_path_factory):
+    building = json.loads(
+        (resources.files("clients.sim") / "buildings" / "demo-4story.json").read_text()
+    )
+    motion = groundmotion.stochastic_ground_motion(
+        duration_s=20.0, pga_m_s2=0.35 * G_TO_M_S2, seed=7
+    )
+    result = scenario.simulate_scenario(
+        motion, building, scenario.default_phones(len(building["story_heights_m"]), 2), seed=7
+    )
+    return scenario.write_scenario(result, tmp_path_factory.mktemp("e2e") / "demo-hall")
+
+
+@pytest.fixture(scope="module")
+def direct(sim_folder) -> dict:
+    return assess_folder(sim_folder)
+
+
+def serve_and_replay(sim_folder, tmp_path, database_url, transport, chain_processes) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = Settings(
+        data_dir=tmp_path,
+        database_url=database_url,
+        admin_key=ADMIN_KEY,
+        zenoh_listen=[endpoint],
+    )
+    with Service(settings, port=0, chain_processes=chain_processes) as svc:
+        report = replay(
+            sim_folder,
+            transport=transport,
+            api=svc.url,
+            admin_key=ADMIN_KEY,
+            zenoh_connect=endpoint,
+            speed="max",
+        )
+        assert report.devices == 10 and report.chunks > 0
+        deadline = time.monotonic() + ASSESSMENT_TIMEOUT_S
+        while time.monotonic() < deadline:
+            r = httpx.get(f"{svc.url}/v1/buildings/demo-hall/assessment")
+            if r.status_code == 200:
+                break
+            assert r.status_code == 404, r.text
+            time.sleep(0.25)
+        assert r.status_code == 200, f"no assessment within {ASSESSMENT_TIMEOUT_S} s"
+        events = httpx.get(f"{svc.url}/v1/events").json()
+        history = httpx.get(f"{svc.url}/v1/buildings/demo-hall/assessments").json()
+    assert [e["status"] for e in events] == ["assessed"]
+    assert len(history) == 1  # one assessment row for the one event
+    return r.json()
+
+
+def check_contract_shape(doc: dict, n_stories: int) -> None:
+    """CONTRACT §3, field by field."""
+    assert set(doc) == {"building_id", "event", "tag", "max_peak_idr", "stories", "floors"}
+    assert ISO_Z.match(doc["event"]["start"]) and ISO_Z.match(doc["event"]["end"])
+    assert doc["tag"] in ("green", "yellow", "red", "unknown")
+    assert [s["story"] for s in doc["stories"]] == list(range(1, n_stories + 1))
+    for story in doc["stories"]:
+        assert story["source"] in ("measured", "interpolated", "unknown")
+        assert (story["peak_idr"] is None) == (story["source"] == "unknown")
+    assert [f["floor"] for f in doc["floors"]] == list(range(n_stories + 1))
+    for floor in doc["floors"]:
+        assert isinstance(floor["devices_used"], list)
+        assert all({"device_id", "reason"} <= set(r) for r in floor["devices_rejected"])
+
+
+def check_same_answer(served: dict, direct: dict) -> None:
+    assert served["building_id"] == direct["building_id"]
+    assert served["tag"] == direct["tag"]
+    for got, want in zip(served["stories"], direct["stories"], strict=True):
+        assert got["source"] == want["source"]
+        if want["peak_idr"] is None:
+            assert got["peak_idr"] is None
+        else:
+            assert got["peak_idr"] == pytest.approx(want["peak_idr"], rel=0.01)
+    assert [f["devices_used"] for f in served["floors"]] == [
+        f["devices_used"] for f in direct["floors"]
+    ]
+
+
+def test_replay_over_http_on_sqlite(sim_folder, direct, tmp_path):
+    served = serve_and_replay(
+        sim_folder, tmp_path, f"sqlite:///{tmp_path / 'q.db'}", "http", chain_processes=0
+    )
+    check_contract_shape(served, 4)
+    check_same_answer(served, direct)
+
+
+def test_replay_over_zenoh_on_sqlite_with_the_process_pool(sim_folder, direct, tmp_path):
+    served = serve_and_replay(
+        sim_folder, tmp_path, f"sqlite:///{tmp_path / 'q.db'}", "zenoh", chain_processes=1
+    )
+    check_contract_shape(served, 4)
+    check_same_answer(served, direct)
+
+
+def test_replay_over_zenoh_on_postgresql(sim_folder, direct, tmp_path, postgres_schemas):
+    served = serve_and_replay(
+        sim_folder, tmp_path, postgres_schemas.new(), "zenoh", chain_processes=0
+    )
+    check_contract_shape(served, 4)
+    check_same_answer(served, direct)

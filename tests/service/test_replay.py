@@ -1,0 +1,175 @@
+"""The replay client: chunking, the noise window, the time shift, pacing, and its confirmations."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from clients.replay import ReplayError, chunk_frames, noise_frame, replay, to_ns
+from service.demo import free_port
+from service.serve import Service
+from service.settings import Settings
+from service.store import repository
+from service.store.db import make_engine, make_sessionmaker, session_scope
+from service.transport import MemoryTransport
+from service.wire import decode_frame, decode_payload
+from tests.service.helpers import ADMIN_KEY, BUILDING, device_doc
+
+S = 1_000_000_000
+
+
+def test_chunks_split_at_the_span_and_at_every_repeated_or_backwards_stamp():
+    t = np.array([0, 1, 2, 2, 3, 1, 2, 5, 6, 7, 8], dtype=np.int64) * (S // 4)
+    acc = np.arange(t.size * 3, dtype=float).reshape(-1, 3)
+    frames = chunk_frames("d", t, acc, chunk_s=1.0, max_samples=100)
+    # 0.25 s steps: [0 1 2] | repeated 2: [2 3] | backwards 1: [1 2] | 5 is a full 1 s
+    # (4 steps) after 1: [5 6 7 8]
+    q = S // 4
+    assert [f.time_ns.tolist() for f in frames] == [
+        [0, q, 2 * q],
+        [2 * q, 3 * q],
+        [q, 2 * q],
+        [5 * q, 6 * q, 7 * q, 8 * q],
+    ]
+    assert [f.seq for f in frames] == [0, 1, 2, 3]
+    # concatenated by seq they are the recording, row for row
+    assert np.array_equal(np.concatenate([f.time_ns for f in frames]), t)
+    assert np.array_equal(np.concatenate([f.acc_m_s2 for f in frames]), acc.astype(np.float32))
+
+
+def test_a_chunk_never_holds_more_than_the_sample_limit():
+    t = np.arange(1000, dtype=np.int64) * 1000
+    frames = chunk_frames("d", t, np.zeros((1000, 3)), chunk_s=10.0, max_samples=300)
+    assert [f.n for f in frames] == [300, 300, 300, 100]
+
+
+def test_the_noise_window_is_the_first_seconds_with_increasing_stamps():
+    t = np.array([0, 1, 1, 2, 3, 2, 4, 30], dtype=np.int64) * S
+    frame = noise_frame("d", t, np.zeros((t.size, 3)), noise_s=10.0)
+    assert frame.time_ns.tolist() == [0, S, 2 * S, 3 * S, 4 * S]
+
+
+def test_the_shift_is_whole_seconds_and_keeps_the_fractions():
+    t = np.array([1_798_761_600.004913, 1_798_761_600.009913])
+    ns = to_ns(t, -1_000_000)
+    # exact but for float64's resolution at 1.8e9 s (2**-22 s = 238 ns)
+    want = np.array([1_797_761_600_004_913_000, 1_797_761_600_009_913_000])
+    assert np.all(np.abs(ns - want) <= 238)
+    assert ns.dtype == np.int64
+
+
+class RecordingTransport(MemoryTransport):
+    """The memory transport, noting the replay's clock at each message."""
+
+    def __init__(self, ingestor, clock) -> None:
+        super().__init__(ingestor)
+        self.clock = clock
+        self.log = []
+
+    def publish(self, key, payload, attachment=None):
+        self.log.append((self.clock(), key, payload))
+        return super().publish(key, payload, attachment)
+
+
+def phone_folder(tmp_path, duration_s: float = 20.0, rate_hz: float = 50.0):
+    folder = tmp_path / "b17"
+    folder.mkdir()
+    (folder / "building.json").write_text(json.dumps(BUILDING))
+    for device_id, floor in (("b17-f0-p01", 0), ("b17-f3-p02", 3)):
+        doc = device_doc(device_id, floor, nominal_rate_hz=rate_hz)
+        (folder / f"{device_id}.json").write_text(json.dumps(doc))
+        n = round(duration_s * rate_hz)
+        t = 1_798_761_600.25 + np.arange(n) / rate_hz  # 2027: the future, as simulated
+        rows = [f"{ti:.6f},0.01,-0.02,9.81" for ti in t]
+        text = "time_s,ax_mps2,ay_mps2,az_mps2\n" + "\n".join(rows)
+        (folder / f"{device_id}.csv").write_text(text)
+    return folder
+
+
+@pytest.fixture
+def service(tmp_path):
+    settings = Settings(
+        data_dir=tmp_path,
+        admin_key=ADMIN_KEY,
+        zenoh_listen=[f"tcp/127.0.0.1:{free_port()}"],
+    )
+    with Service(settings, port=0, chain_processes=0) as svc:
+        yield svc
+
+
+def stored_stamps(svc, device_id: str) -> np.ndarray:
+    engine = make_engine(svc.settings.database_url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as session:
+            chunks = repository.chunks_in_range(session, device_id)
+            return np.concatenate([decode_payload(c.payload, c.n_samples)[0] for c in chunks])
+    finally:
+        engine.dispose()
+
+
+def test_speed_1_paces_messages_by_the_recordings_clock(tmp_path, service):
+    folder = phone_folder(tmp_path)
+    fake = {"now": time.time()}
+    start = fake["now"]
+
+    def sleep(seconds: float) -> None:
+        fake["now"] += seconds
+
+    transport = RecordingTransport(service.ingestor, lambda: fake["now"])
+    transport.start()
+    report = replay(
+        folder,
+        transport="memory",
+        api=service.url,
+        admin_key=ADMIN_KEY,
+        speed="1",
+        memory=transport,
+        clock=lambda: fake["now"],
+        sleep=sleep,
+    )
+    assert report.devices == 2 and report.chunks == 2 * 20
+    # the record's start maps to the present: shift floor(now - t_first) whole seconds
+    assert report.shift_s == int(np.floor(start - 1_798_761_600.25))
+    stamps = stored_stamps(service, "b17-f0-p01")
+    assert stamps[0] / S == pytest.approx(1_798_761_600.25 + report.shift_s, abs=1e-6)
+    assert stamps[0] / S <= start
+    # every message leaves once the wall clock has reached its last stamp, not before
+    for sent_at, _, payload in transport.log:
+        frame = decode_frame(payload)
+        assert sent_at >= frame.t_last_ns / S
+        assert sent_at - frame.t_last_ns / S < 1.0
+    kinds = [key.rsplit("/", 1)[1] for _, key, _ in transport.log]
+    first_noise = kinds.index("noise")
+    assert first_noise > 0  # a phone sends its noise once its first 10 s are recorded
+    # the last sample (19.98 s in) goes out 19.98 s after the start, less the shift's rounding
+    rounding_s = (start - 1_798_761_600.25) % 1.0
+    assert fake["now"] - start == pytest.approx(19.98 - rounding_s, abs=1e-3)
+
+
+def test_speed_max_maps_the_end_to_now_and_sends_noise_first(tmp_path, service):
+    folder = phone_folder(tmp_path)
+    transport = RecordingTransport(service.ingestor, time.time)
+    transport.start()
+    before = time.time()
+    report = replay(
+        folder, transport="memory", api=service.url, admin_key=ADMIN_KEY, memory=transport
+    )
+    stamps = stored_stamps(service, "b17-f3-p02")
+    assert stamps[-1] / S <= before + 1.0  # nothing in the future
+    assert before - stamps[-1] / S < 2.0  # and the end is the present
+    kinds = [key.rsplit("/", 1)[1] for _, key, _ in transport.log]
+    assert kinds[:2] == ["noise", "noise"] and set(kinds[2:]) == {"chunk"}
+    assert report.chunks == 40
+
+
+def test_a_refused_replay_says_why(tmp_path, service):
+    folder = phone_folder(tmp_path)
+    with pytest.raises(ReplayError, match=r"HTTP 401.*--admin-key"):
+        replay(folder, transport="http", api=service.url, admin_key="wrong")
+    with pytest.raises(ReplayError, match="cannot reach"):
+        replay(folder, transport="http", api=f"http://127.0.0.1:{free_port()}", admin_key="k")
+    with pytest.raises(ReplayError, match="speed"):
+        replay(folder, transport="http", api=service.url, admin_key=ADMIN_KEY, speed="2")
