@@ -9,10 +9,12 @@ PY     := $(VENV)/bin/python
 DEMO_OUT ?= demo-out
 GROUND_MOTIONS ?= ../shared/data/ground_motions
 
-# System libraries openseespy (the simulator's building model) links against.
+# System libraries openseespy (the simulator's building model) links against; the tests
+# also need the headless browser of the dashboard test (tests/service/test_dashboard_browser.py).
 SYSTEM_PACKAGES := libblas3 liblapack3
+TEST_SYSTEM_PACKAGES := $(SYSTEM_PACKAGES) chromium
 
-.PHONY: demo test lint bench system-deps clean
+.PHONY: demo test lint bench system-deps test-system-deps clean
 
 $(VENV)/.installed-runtime: pyproject.toml | system-deps
 	$(PYTHON) -m venv $(VENV)
@@ -20,14 +22,15 @@ $(VENV)/.installed-runtime: pyproject.toml | system-deps
 	$(PY) -m pip install --quiet -e '.[sim]'
 	touch $@
 
-$(VENV)/.installed-dev: pyproject.toml | system-deps
+$(VENV)/.installed-dev: pyproject.toml | test-system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@ $(VENV)/.installed-runtime
 
-system-deps:
-	@missing=""; for p in $(SYSTEM_PACKAGES); do \
+# $(call apt_install,PACKAGES): install what is missing (as root), else print the command.
+define apt_install
+	@missing=""; for p in $(1); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
 	done; \
 	if [ -n "$$missing" ]; then \
@@ -39,6 +42,13 @@ system-deps:
 	    echo "run: sudo apt-get update && sudo apt-get install -y$$missing"; exit 1; \
 	  fi; \
 	fi
+endef
+
+system-deps:
+	$(call apt_install,$(SYSTEM_PACKAGES))
+
+test-system-deps:
+	$(call apt_install,$(TEST_SYSTEM_PACKAGES))
 
 demo: $(VENV)/.installed-runtime
 	$(VENV)/bin/quaketag demo --out $(DEMO_OUT)

@@ -18,8 +18,8 @@ from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 from sqlalchemy import Engine
 
-from service import migrations
-from service.api.routes import buildings, devices, events, health, ingest
+from service import dashboard, migrations
+from service.api.routes import buildings, devices, events, exports, health, ingest
 from service.errors import PayloadTooLarge, install_exception_handlers
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
@@ -80,8 +80,9 @@ def create_app(
 
     install_exception_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
-    for module in (health, buildings, devices, ingest, events):
+    for module in (health, buildings, devices, ingest, events, exports):
         app.include_router(module.router)
+    dashboard.install(app)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
 

@@ -1,0 +1,197 @@
+"""Exports: GeoJSON of the assessments, QuakeML of the events, miniSEED and StationXML of a
+building's fused floor records (:mod:`service.exports` does the formats)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query
+from fastapi.responses import JSONResponse, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from pipeline.contract import ID_PATTERN
+from service import exports
+from service.api.deps import SessionDep
+from service.api.routes.buildings import BuildingId, EndTime, Limit, StartTime, time_window
+from service.api.schemas import Tag
+from service.errors import InvalidInput, NotFound
+from service.store import repository
+from service.store.models import Assessment, Building
+
+router = APIRouter(tags=["exports"])
+
+FloorRecordsSource = Callable[[Session, Assessment], exports.FloorRecords | None]
+"""Where the fused floor records of an assessment come from; ``None`` when there are none."""
+
+
+def no_floor_records(_session: Session, _assessment: Assessment) -> exports.FloorRecords | None:
+    """The default source: none, as the store keeps no fused floor records yet.
+
+    The chain fuses each floor's phones (seed Eq. 5-2..5-6) but returns only
+    peaks; once it returns the records, a source that stores or recomputes
+    them replaces this one (tests override :func:`get_floor_records_source`).
+    """
+    return None
+
+
+def get_floor_records_source() -> FloorRecordsSource:
+    return no_floor_records
+
+
+FloorRecordsDep = Annotated[FloorRecordsSource, Depends(get_floor_records_source)]
+
+
+def _xml(body: bytes, media_type: str, filename: str) -> Response:
+    return Response(
+        body,
+        media_type=media_type,
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
+@router.get(
+    "/v1/exports/assessments.geojson",
+    summary="Latest tag and max peak drift of every located building, as GeoJSON (RFC 7946)",
+    description="A FeatureCollection of Points `[lon, lat]`, one per building with a "
+    "location; properties `building_id`, `name`, `structure_type`, `tag` (null while "
+    "unassessed), `max_peak_idr`, `event_start`, `event_end`, `updated`.",
+    response_class=JSONResponse,
+    responses={200: {"content": {exports.GEOJSON_MEDIA_TYPE: {}}}},
+)
+def assessments_geojson(
+    session: SessionDep,
+    tag: Annotated[Tag | None, Query(description="keep buildings whose latest tag is this")] = None,
+) -> JSONResponse:
+    rows = repository.list_buildings(session, tag=tag)
+    doc = exports.assessments_geojson(
+        exports.AssessedBuilding(
+            building=b.doc,
+            result=None if a is None else a.result,
+            updated=None if a is None else a.created_at,
+        )
+        for b, a in rows
+    )
+    return JSONResponse(doc, media_type=exports.GEOJSON_MEDIA_TYPE)
+
+
+@router.get(
+    "/v1/exports/events.quakeml",
+    summary="Detected events as QuakeML 1.2",
+    description="One QuakeML event per detected building event (type `earthquake`, "
+    "certainty `suspected`). Its origin, when the building has a location, is NOT a "
+    "hypocentre: time = start of the shaking at the building, latitude/longitude = the "
+    "building's, no depth. End of shaking, tag and max peak drift are in the event's "
+    "comment. Filters as `GET /v1/events`.",
+    response_class=Response,
+    responses={200: {"content": {exports.QUAKEML_MEDIA_TYPE: {}}}},
+)
+def events_quakeml(
+    session: SessionDep,
+    starttime: StartTime = None,
+    endtime: EndTime = None,
+    building_id: Annotated[
+        str | None, Query(pattern=ID_PATTERN.pattern, description="only this building")
+    ] = None,
+    limit: Limit = 100,
+) -> Response:
+    start, end = time_window(starttime, endtime)
+    events = repository.list_events(
+        session, starttime=start, endtime=end, building_id=building_id, limit=limit
+    )
+    newest: dict[int, Assessment] = {}
+    if events:
+        query = (
+            select(Assessment)
+            .where(Assessment.event_id.in_([e.id for e in events]))
+            .order_by(Assessment.id)
+        )
+        newest = {a.event_id: a for a in session.scalars(query)}
+    ids = sorted({e.building_id for e in events})
+    docs = {
+        b.building_id: b.doc
+        for b in session.scalars(select(Building).where(Building.building_id.in_(ids)))
+    }
+    body = exports.events_quakeml(
+        [
+            exports.DetectedEvent(
+                event_id=e.id,
+                building=docs[e.building_id],
+                start=e.start_time,
+                end=e.end_time,
+                status=e.status,
+                detected_at=e.detected_at,
+                result=None if e.id not in newest else newest[e.id].result,
+            )
+            for e in events
+        ]
+    )
+    return _xml(body, exports.QUAKEML_MEDIA_TYPE, "events.quakeml")
+
+
+def _records(
+    session: Session, building_id: str, source: FloorRecordsSource
+) -> tuple[Building, exports.FloorRecords]:
+    building = repository.get_building(session, building_id)
+    if building is None:
+        raise NotFound(f"building {building_id!r} is not registered", code="unknown_building")
+    assessment = repository.latest_assessment(session, building_id)
+    if assessment is None:
+        raise NotFound(f"building {building_id!r} has no assessment yet", code="no_assessment")
+    records = source(session, assessment)
+    if records is None or not records.has_samples:
+        raise NotFound(
+            f"the latest assessment of building {building_id!r} has no fused floor records "
+            "(the service does not keep them yet)",
+            code="no_floor_records",
+        )
+    return building, records
+
+
+_RECORD_ERRORS = {404: {"description": "no such building, no assessment, or no floor records"}}
+
+
+@router.get(
+    "/v1/buildings/{building_id}/export.mseed",
+    summary="The latest assessment's fused floor records as miniSEED",
+    description="Horizontal acceleration along the building axis, m/s^2, FLOAT64; SEED ids "
+    "`QT.<station>.<floor, 2 digits>.HN1` (band code from the sampling rate). A floor's "
+    "gaps split it into several records. The station code is the building id upper-cased "
+    "when it fits five letters/digits, else a hashed code; the StationXML names the id.",
+    response_class=Response,
+    responses={200: {"content": {exports.MSEED_MEDIA_TYPE: {}}}, **_RECORD_ERRORS},
+)
+def floor_records_mseed(
+    building_id: BuildingId, session: SessionDep, source: FloorRecordsDep
+) -> Response:
+    _, records = _records(session, building_id, source)
+    try:
+        body = exports.floor_records_mseed(records)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), code="unexportable") from exc
+    return _xml(body, exports.MSEED_MEDIA_TYPE, f"{building_id}.mseed")
+
+
+@router.get(
+    "/v1/buildings/{building_id}/export.stationxml",
+    summary="StationXML of the channels of `export.mseed`",
+    description="Network QT, the building as station (its location; ground elevation 0 m "
+    "as a placeholder), one channel per floor record at the floor's height, units M/S**2.",
+    response_class=Response,
+    responses={200: {"content": {exports.STATIONXML_MEDIA_TYPE: {}}}, **_RECORD_ERRORS},
+)
+def floor_records_stationxml(
+    building_id: BuildingId, session: SessionDep, source: FloorRecordsDep
+) -> Response:
+    building, records = _records(session, building_id, source)
+    if exports.building_location(building.doc) is None:
+        raise NotFound(
+            f"building {building_id!r} has no location; StationXML needs one",
+            code="no_location",
+        )
+    try:
+        body = exports.floor_records_stationxml(records, building.doc)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), code="unexportable") from exc
+    return _xml(body, exports.STATIONXML_MEDIA_TYPE, f"{building_id}.xml")
