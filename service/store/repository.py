@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import contract
 from pipeline.tagging import TAGS
+from pipeline.times import iso_utc
 from service.errors import Conflict, Forbidden, InvalidInput, NotFound, ServiceUnavailable
 from service.store.models import (
     EVENT_STATUSES,
@@ -480,6 +481,13 @@ def save_assessment(
             event.status = "assessed"
             event.updated_at = now
         doc = {k: v for k, v in result.items() if k != "provenance"}
+        if not doc.get("event") and event.start_time and event.end_time:
+            # the chain found no shaking in the data (an "unknown" result without its own
+            # window): the stored document carries the detector's event, as CONTRACT §3 asks
+            doc["event"] = {
+                "start": iso_utc(event.start_time.timestamp()),
+                "end": iso_utc(event.end_time.timestamp()),
+            }
         assessment = Assessment(
             building_id=building_id,
             event_id=event.id,

@@ -305,3 +305,26 @@ def test_a_bug_is_a_json_500_and_a_database_outage_a_503(app):
         r = client.get("/db-down")
         assert (r.status_code, r.json()["code"]) == (503, "unavailable")
         assert r.headers["Retry-After"] == "5"
+
+
+def test_unknown_result_without_its_own_window_carries_the_detected_event(client, sessions):
+    """The chain answers ``"event": null`` when it finds no shaking; the stored assessment
+    then carries the detector's window, so CONTRACT §3's ``event`` is always there."""
+    client.post("/v1/buildings", json=BUILDING, headers=admin())
+    with sessions() as session:
+        event = repository.open_event(session, "b17", datetime(2026, 4, 2, 6, 30, tzinfo=UTC))
+        repository.update_event(
+            session, event.id, end_time=datetime(2026, 4, 2, 6, 31, tzinfo=UTC), status="closed"
+        )
+        doc = result(
+            BUILDING, "2026-04-02T06:30:01.000Z", "2026-04-02T06:30:50.000Z", [0.002] * 4, "green"
+        )
+        doc |= {"event": None, "tag": "unknown", "max_peak_idr": None}
+        repository.save_assessment(session, "b17", doc, event_id=event.id)
+    r = client.get("/v1/buildings/b17/assessment")
+    assert r.status_code == 200, r.text
+    assert r.json()["event"] == {
+        "start": "2026-04-02T06:30:00.000Z",
+        "end": "2026-04-02T06:31:00.000Z",
+    }
+    assert r.json()["tag"] == "unknown"
