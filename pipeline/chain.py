@@ -138,8 +138,16 @@ def assess_folder(folder: str | Path, config: dict | None = None) -> dict:
     return assess(io.read_folder(folder), config)
 
 
-def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
-    """The assessment of one building (CONTRACT §3 plus ``provenance``)."""
+def assess(
+    reading: io.FolderReading, config: dict | None = None, *, keep_records: bool = False
+) -> dict:
+    """The assessment of one building (CONTRACT §3 plus ``provenance``).
+
+    With ``keep_records`` the result also holds ``records``: the fused floor accelerations
+    on the building's synchronised time base (``starttime_s`` UNIX epoch s, ``fs_hz``,
+    ``floor_acc_m_s2`` {floor: (n,) m/s^2 along the building axis, as steps 5-6 integrate
+    it}, floors without phones absent), for exports such as miniSEED. Not JSON: numpy arrays.
+    """
     cfg = merge_config(config)
     building = reading.building
     drift_limits(building.structure_type, cfg["tag"]["limits"])  # fail before the work
@@ -239,7 +247,7 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
                 "peak_displacement_m": None if np.isnan(pk) else round(float(pk), 5),
             }
         )
-    return {
+    result = {
         "building_id": building.building_id,
         "event": {"start": iso_utc(t_start), "end": iso_utc(t_end)},
         "tag": tag,
@@ -260,6 +268,14 @@ def assess(reading: io.FolderReading, config: dict | None = None) -> dict:
             "floors": floor_info,
         },
     }
+    if keep_records:
+        result["records"] = {
+            "starttime_s": epoch0 + grid_t0,
+            "fs_hz": fs,
+            # what steps 5-6 integrated: the fusion, bridged through slip intervals
+            "floor_acc_m_s2": {f: floor_acc[:, f].copy() for f in range(n_floors) if has_data[f]},
+        }
+    return result
 
 
 # ----------------------------------------------------------------------------- steps

@@ -12,12 +12,15 @@ the direct tag and story drifts within 1 %.
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import time
 from importlib import resources
 
 import httpx
+import numpy as np
+import obspy
 import pytest
 
 from clients.replay import replay
@@ -67,7 +70,11 @@ def direct(sim_folder) -> dict:
     return assess_folder(sim_folder)
 
 
-def serve_and_replay(sim_folder, tmp_path, database_url, transport, chain_processes) -> dict:
+def serve_and_replay(
+    sim_folder, tmp_path, database_url, transport, chain_processes, exports=None
+) -> dict:
+    """Replay into a served store; the assessment document (and ``exports``, when a dict is
+    given, the building's miniSEED fetched before the service stops)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = Settings(
         data_dir=tmp_path,
@@ -95,6 +102,10 @@ def serve_and_replay(sim_folder, tmp_path, database_url, transport, chain_proces
         assert r.status_code == 200, f"no assessment within {ASSESSMENT_TIMEOUT_S} s"
         events = httpx.get(f"{svc.url}/v1/events").json()
         history = httpx.get(f"{svc.url}/v1/buildings/demo-hall/assessments").json()
+        if exports is not None:
+            exports["mseed"] = httpx.get(
+                f"{svc.url}/v1/buildings/demo-hall/export.mseed", timeout=120.0
+            )
     assert [e["status"] for e in events] == ["assessed"]
     assert len(history) == 1  # one assessment row for the one event
     return r.json()
@@ -130,11 +141,27 @@ def check_same_answer(served: dict, direct: dict) -> None:
 
 
 def test_replay_over_http_on_sqlite(sim_folder, direct, tmp_path):
+    exported: dict = {}
     served = serve_and_replay(
-        sim_folder, tmp_path, f"sqlite:///{tmp_path / 'q.db'}", "http", chain_processes=0
+        sim_folder,
+        tmp_path,
+        f"sqlite:///{tmp_path / 'q.db'}",
+        "http",
+        chain_processes=0,
+        exports=exported,
     )
     check_contract_shape(served, 4)
     check_same_answer(served, direct)
+    # the fused floor records, recomputed from the stored chunks, as miniSEED
+    r = exported["mseed"]
+    assert r.status_code == 200, r.text[:300]
+    stream = obspy.read(io.BytesIO(r.content))
+    assert {tr.stats.location for tr in stream} == {f"{f:02d}" for f in range(5)}
+    assert {tr.stats.channel for tr in stream} == {"HN1"}
+    assert all(tr.stats.sampling_rate == 200.0 for tr in stream)
+    for floor in direct["floors"]:
+        tr = stream.select(location=f"{floor['floor']:02d}")[0]
+        assert np.nanmax(np.abs(tr.data)) > 0.1  # m/s^2: the shaking is in it
 
 
 def test_replay_over_zenoh_on_sqlite_with_the_process_pool(sim_folder, direct, tmp_path):

@@ -3,6 +3,8 @@ building's fused floor records (:mod:`service.exports` does the formats)."""
 
 from __future__ import annotations
 
+import logging
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Annotated
 
@@ -12,32 +14,77 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.contract import ID_PATTERN
+from pipeline.units import NS_PER_S
 from service import exports
 from service.api.deps import SessionDep
 from service.api.routes.buildings import BuildingId, EndTime, Limit, StartTime, time_window
 from service.api.schemas import Tag
 from service.errors import InvalidInput, NotFound
 from service.store import repository
-from service.store.models import Assessment, Building
+from service.store.models import Assessment, Building, Event
 
 router = APIRouter(tags=["exports"])
+logger = logging.getLogger(__name__)
 
 FloorRecordsSource = Callable[[Session, Assessment], exports.FloorRecords | None]
 """Where the fused floor records of an assessment come from; ``None`` when there are none."""
 
 
-def no_floor_records(_session: Session, _assessment: Assessment) -> exports.FloorRecords | None:
-    """The default source: none, as the store keeps no fused floor records yet.
+RECORD_MARGINS_S = (40.0, 20.0)
+"""Data read before the event's start and after its end, s: the workers' assessment window
+(:class:`service.workers.building.WorkerConfig` ``pre_event_s``, ``post_event_s``)."""
 
-    The chain fuses each floor's phones (seed Eq. 5-2..5-6) but returns only
-    peaks; once it returns the records, a source that stores or recomputes
-    them replaces this one (tests override :func:`get_floor_records_source`).
+_RECORDS_CACHE: OrderedDict[tuple[str, int], exports.FloorRecords | None] = OrderedDict()
+_RECORDS_CACHE_SIZE = 8
+
+
+def recomputed_floor_records(
+    session: Session, assessment: Assessment
+) -> exports.FloorRecords | None:
+    """The assessment's fused floor records, recomputed from the stored chunks.
+
+    The store keeps every chunk but not the chain's fused floor records (seed Eq. 5-2..5-6),
+    so they are recomputed: the same window the workers read, the chain with the config
+    recorded in the assessment's provenance, ``keep_records=True``. A few seconds per
+    building; the last few results are cached by database and assessment id.
     """
-    return None
+    key = (str(session.get_bind().url), assessment.id)
+    if key in _RECORDS_CACHE:
+        _RECORDS_CACHE.move_to_end(key)
+        return _RECORDS_CACHE[key]
+    from pipeline.chain import assess
+    from service.workers.assessment import load_reading
+
+    event = session.get(Event, assessment.event_id)
+    records = None
+    if event is not None and event.end_time is not None:
+        before, after = RECORD_MARGINS_S
+        start_ns = round((event.start_time.timestamp() - before) * NS_PER_S)
+        end_ns = round((event.end_time.timestamp() + after) * NS_PER_S)
+        reading = load_reading(session, assessment.building_id, start_ns, end_ns)
+        recorded = dict((assessment.provenance or {}).get("config") or {})
+        recorded.pop("version", None)  # the effective config as overrides of today's chain
+        out = None
+        if reading.recordings:
+            try:
+                out = assess(reading, recorded, keep_records=True).get("records")
+            except ValueError as exc:  # e.g. a config of an older chain: no records, say why
+                logger.warning("floor records of assessment %s: %s", assessment.id, exc)
+            if out is not None:
+                records = exports.FloorRecords(
+                    building_id=assessment.building_id,
+                    starttime_s=out["starttime_s"],
+                    fs=out["fs_hz"],
+                    acc_m_s2=out["floor_acc_m_s2"],
+                )
+    _RECORDS_CACHE[key] = records
+    while len(_RECORDS_CACHE) > _RECORDS_CACHE_SIZE:
+        _RECORDS_CACHE.popitem(last=False)
+    return records
 
 
 def get_floor_records_source() -> FloorRecordsSource:
-    return no_floor_records
+    return recomputed_floor_records
 
 
 FloorRecordsDep = Annotated[FloorRecordsSource, Depends(get_floor_records_source)]
@@ -143,7 +190,7 @@ def _records(
     if records is None or not records.has_samples:
         raise NotFound(
             f"the latest assessment of building {building_id!r} has no fused floor records "
-            "(the service does not keep them yet)",
+            "(no stored data in its window)",
             code="no_floor_records",
         )
     return building, records
