@@ -32,8 +32,10 @@ reason and the chain goes on.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -162,40 +164,47 @@ def assess(
     if not phones:
         return _unknown_result(building, cfg, rejected, "no readable recordings")
     epoch0 = math.floor(min(float(np.min(p.rec.time_s)) for p in phones))
+    clock = _StepClock()
 
-    for p in phones:
-        _stamps_and_noise(p, epoch0, fs, cfg)
+    with clock("stamps"):
+        for p in phones:
+            _stamps_and_noise(p, epoch0, fs, cfg)
     live = [p for p in phones if p.reject_reason is None]
-    for p in live:
-        _denoise(p, fs, cfg)
+    with clock("denoise"):
+        for p in live:
+            _denoise(p, fs, cfg)
     live = [p for p in live if p.reject_reason is None]
-    _detect_slip(live, cfg)
+    with clock("slip"):
+        _detect_slip(live, cfg)
     live = [p for p in live if p.reject_reason is None]
     if not live:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no usable phones")
 
-    _synchronise(live, fs, cfg)
-    _reanchor_floors(live, cfg)
-    grid_t0, n_grid = _building_grid(live, fs)
-    for p in live:
-        _to_building_grid(p, grid_t0, n_grid, fs, cfg)
+    with clock("sync"):
+        _synchronise(live, fs, cfg)
+        _reanchor_floors(live, cfg)
+        grid_t0, n_grid = _building_grid(live, fs)
+        for p in live:
+            _to_building_grid(p, grid_t0, n_grid, fs, cfg)
 
     acc = np.column_stack([p.x for p in live])
     usable = np.column_stack([p.valid & ~p.sliding for p in live])
     floors = np.array([p.floor for p in live])
     noise_var = np.array([p.noise_var_x for p in live])
-    _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg)
-    fused, floor_acc, bridge_reports = _fuse_and_bridge(
-        acc, usable, floors, noise_var, n_floors, fs, cfg, heights
-    )
+    with clock("fuse"):
+        _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg)
+        fused, floor_acc, bridge_reports = _fuse_and_bridge(
+            acc, usable, floors, noise_var, n_floors, fs, cfg, heights
+        )
     has_data = np.array([np.any(floors == f) for f in range(n_floors)])
     noise_sigma = float(np.sqrt(np.median(noise_var)))
     try:
-        window = integrate.shaking_window(
-            np.where(fused.observed[:, has_data], floor_acc[:, has_data], 0.0),
-            fs,
-            noise_sigma_m_s2=noise_sigma,
-        )
+        with clock("integrate"):
+            window = integrate.shaking_window(
+                np.where(fused.observed[:, has_data], floor_acc[:, has_data], 0.0),
+                fs,
+                noise_sigma_m_s2=noise_sigma,
+            )
     except ValueError:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no shaking found")
 
@@ -214,21 +223,24 @@ def assess(
     if dropped:
         # a rejected phone must not feed the floor at all: fuse and bridge again without it
         usable[:, dropped] = False
-        fused, floor_acc, bridge_reports = _fuse_and_bridge(
-            acc, usable, floors, noise_var, n_floors, fs, cfg, heights
-        )
+        with clock("fuse"):
+            fused, floor_acc, bridge_reports = _fuse_and_bridge(
+                acc, usable, floors, noise_var, n_floors, fs, cfg, heights
+            )
 
     floor_info, measured = _floor_coverage(fused, bridge_reports, has_data, window, fs, cfg)
-    disp, corner = _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg)
-    filled = drift.fill_missing_floors(disp, measured, heights)
-    idr = drift.story_drift_ratios(filled.disp_m, heights)
-    peak = drift.peak_abs(idr)
-    band = _bootstrap_band(
-        live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
-    )
-    band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg)
-    stories = _stories(peak, band, drift.story_sources(filled.floor_source))
-    tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
+    with clock("integrate"):
+        disp, corner = _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg)
+    with clock("drift"):
+        filled = drift.fill_missing_floors(disp, measured, heights)
+        idr = drift.story_drift_ratios(filled.disp_m, heights)
+        peak = drift.peak_abs(idr)
+        band = _bootstrap_band(
+            live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
+        )
+        band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg)
+        stories = _stories(peak, band, drift.story_sources(filled.floor_source))
+        tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
 
     t_start = epoch0 + grid_t0 + window.start / fs
     t_end = epoch0 + grid_t0 + window.end / fs
@@ -266,6 +278,7 @@ def assess(
             "phones": [_phone_provenance(p) for p in phones],
             "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
             "floors": floor_info,
+            "timings_s": clock.totals(),
         },
     }
     if keep_records:
@@ -279,6 +292,25 @@ def assess(
 
 
 # ----------------------------------------------------------------------------- steps
+
+
+class _StepClock:
+    """Wall seconds spent per step (``provenance.timings_s``; bench/chain reads them)."""
+
+    def __init__(self) -> None:
+        self._totals: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, step: str):
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            spent = time.perf_counter() - started
+            self._totals[step] = self._totals.get(step, 0.0) + spent
+
+    def totals(self) -> dict[str, float]:
+        return {step: round(s, 4) for step, s in self._totals.items()}
 
 
 def _stamps_and_noise(p: _Phone, epoch0: float, fs: float, cfg: dict) -> None:

@@ -53,6 +53,9 @@ def test_result_follows_the_contract(full):
     assert all(len(f["devices_used"]) == 3 for f in result["floors"])
     assert result["provenance"]["config"]["version"] == CONFIG_VERSION
     assert result["provenance"]["config"]["slip"]["method"] == "lstm"
+    timings = result["provenance"]["timings_s"]
+    assert set(timings) == {"stamps", "denoise", "slip", "sync", "fuse", "integrate", "drift"}
+    assert all(t >= 0 for t in timings.values())
 
 
 def test_drift_is_close_to_the_truth(full):
