@@ -212,6 +212,73 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise CliError(f"could not start: {first_line}") from exc
 
 
+def _scale_out_settings(args: argparse.Namespace, prog: str, **overrides):
+    """Settings of ``quaketag api`` / ``worker``: arguments over ``QUAKETAG_*`` over defaults."""
+    from service.settings import DEV_ADMIN_KEY, Settings, with_dev_admin_key
+
+    if args.data_dir is not None:
+        overrides["data_dir"] = Path(args.data_dir)
+    if args.database_url is not None:
+        overrides["database_url"] = args.database_url
+    settings, dev_key = with_dev_admin_key(Settings(**overrides))
+    if dev_key:
+        print(
+            f"{prog}: QUAKETAG_ADMIN_KEY is not set; registration uses the development "
+            f"admin key {DEV_ADMIN_KEY!r} (set QUAKETAG_ADMIN_KEY outside development)",
+            flush=True,
+        )
+    import logging
+
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    return settings
+
+
+def cmd_api(args: argparse.Namespace) -> int:
+    """REST API and ingest only; ``quaketag worker`` processes assess (``service.serve``)."""
+    import zenoh
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from service.serve import Service, run
+
+    overrides: dict = {}
+    if args.zenoh_listen is not None:
+        overrides["zenoh_listen"] = [args.zenoh_listen]
+    if args.zenoh_connect is not None:
+        overrides["zenoh_connect"] = [args.zenoh_connect]
+    settings = _scale_out_settings(args, "quaketag api", **overrides)
+    service = Service(
+        settings, host=args.host, port=args.port, with_workers=False, with_zenoh=not args.no_zenoh
+    )
+    try:
+        return run(service, announce=lambda line: print(line, flush=True), prog="quaketag api")
+    except (OSError, RuntimeError, zenoh.ZError, SQLAlchemyError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CliError(f"could not start: {first_line}") from exc
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Detection and assessment of the buildings this process leases (``service.worker``)."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from service.worker import WorkerService, run
+
+    if args.chain_processes < 0:
+        raise CliError(f"--chain-processes must be 0 or more, got {args.chain_processes}")
+    overrides: dict = {}
+    if args.name is not None:
+        overrides["worker_name"] = args.name
+    settings = _scale_out_settings(args, "quaketag worker", **overrides)
+    service = WorkerService(settings, chain_processes=args.chain_processes)
+    try:
+        return run(service, announce=lambda line: print(line, flush=True))
+    except (OSError, RuntimeError, SQLAlchemyError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CliError(f"could not start: {first_line}") from exc
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a contract folder into a running service (``clients.replay``)."""
     import os
@@ -424,6 +491,38 @@ def build_parser() -> argparse.ArgumentParser:
         "--data-dir", metavar="DIR", help="folder of the SQLite database (default quaketag-data)"
     )
     srv.set_defaults(func=cmd_serve)
+
+    api = sub.add_parser(
+        "api", help="REST API and ingest (HTTP, zenoh) only; `quaketag worker` assesses"
+    )
+    api.add_argument("--host", default="127.0.0.1", help="HTTP address (default 127.0.0.1)")
+    api.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000; 0: any)")
+    api.add_argument(
+        "--zenoh-listen", metavar="ENDPOINT", help="zenoh listen endpoint (QUAKETAG_ZENOH_LISTEN)"
+    )
+    api.add_argument(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        help="zenoh router to connect to (QUAKETAG_ZENOH_CONNECT), e.g. tcp/zenoh:7447",
+    )
+    api.add_argument("--no-zenoh", action="store_true", help="HTTP ingest only")
+    api.add_argument("--database-url", metavar="URL", help="SQLAlchemy URL")
+    api.add_argument("--data-dir", metavar="DIR", help="folder of the SQLite database")
+    api.set_defaults(func=cmd_api)
+
+    wrk = sub.add_parser(
+        "worker", help="detection and assessment of the buildings this process leases"
+    )
+    wrk.add_argument("--name", help="lease owner name (default QUAKETAG_WORKER_NAME, host-pid)")
+    wrk.add_argument(
+        "--chain-processes",
+        type=int,
+        default=1,
+        help="processes for the assessment chain (default 1; 0: in the worker's job thread)",
+    )
+    wrk.add_argument("--database-url", metavar="URL", help="SQLAlchemy URL (shared with the api)")
+    wrk.add_argument("--data-dir", metavar="DIR", help="folder of the SQLite database")
+    wrk.set_defaults(func=cmd_worker)
 
     rep = sub.add_parser("replay", help="replay a contract folder into a running service")
     rep.add_argument("folder", metavar="DIR")

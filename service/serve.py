@@ -60,6 +60,8 @@ class Service:
         chain_processes: int = 1,
         worker_config: WorkerConfig | None = None,
         log_level: str = "warning",
+        with_workers: bool = True,
+        with_zenoh: bool = True,
     ) -> None:
         self.settings = settings
         self.host = host
@@ -67,6 +69,9 @@ class Service:
         self.chain_processes = chain_processes
         self.worker_config = worker_config or WorkerConfig.from_settings(settings)
         self.log_level = log_level
+        self.with_workers = with_workers
+        """False: ``quaketag api``, which only stores (``quaketag worker`` processes assess)."""
+        self.with_zenoh = with_zenoh
         self.engine = None
         self.workers: Workers | None = None
         self.zenoh: ZenohTransport | None = None
@@ -88,21 +93,23 @@ class Service:
             log.info("database at schema revision %s", migrations.head_revision())
             self.engine = make_engine(self.settings.database_url)
             sessions = make_sessionmaker(self.engine)
-            if self.chain_processes > 0:
+            if self.with_workers and self.chain_processes > 0:
                 self._pool = ProcessPoolExecutor(
                     max_workers=self.chain_processes,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=pool_init,
                 )
                 self._pool.submit(warm_up)  # the first event should not wait for imports
-            self.workers = Workers(sessions, self.worker_config, chain_executor=self._pool)
-            self.workers.start()
-            self.app = create_app(
-                self.settings, engine=self.engine, listeners=[self.workers.on_ingest]
-            )
+            listeners = []
+            if self.with_workers:
+                self.workers = Workers(sessions, self.worker_config, chain_executor=self._pool)
+                self.workers.start()
+                listeners.append(self.workers.on_ingest)
+            self.app = create_app(self.settings, engine=self.engine, listeners=listeners)
             self.ingestor = Ingestor(sessions, self.settings, self.app.state.notify_ingest)
-            self.zenoh = ZenohTransport(self.ingestor, service_zenoh_config(self.settings))
-            self.zenoh.start()
+            if self.with_zenoh:
+                self.zenoh = ZenohTransport(self.ingestor, service_zenoh_config(self.settings))
+                self.zenoh.start()
             # proto IPPROTO_TCP: asyncio sets TCP_NODELAY only on sockets that say TCP, and
             # without it every answer waits ~40 ms for a delayed ACK (Nagle)
             family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
@@ -155,7 +162,7 @@ class Service:
         self.stop()
 
 
-def run(service: Service, *, announce=print) -> int:
+def run(service: Service, *, announce=print, prog: str = "quaketag serve") -> int:
     """Start ``service``, serve until SIGINT or SIGTERM, stop cleanly; exit status 0."""
     stop = threading.Event()
     received: list[int] = []
@@ -168,21 +175,31 @@ def run(service: Service, *, announce=print) -> int:
     try:
         service.start()
         settings = service.settings
+        zenoh_line = (
+            f"zenoh listening on {', '.join(settings.zenoh_listen)}"
+            + (
+                f", connected to {', '.join(settings.zenoh_connect)}"
+                if settings.zenoh_connect
+                else ""
+            )
+            + f" (multicast scouting {'on' if settings.zenoh_multicast_scouting else 'off'})"
+            if service.with_zenoh
+            else "zenoh off"
+        )
         announce(
-            f"quaketag serve: REST on {service.url} (OpenAPI {service.url}/docs), "
-            f"zenoh listening on {', '.join(settings.zenoh_listen)} "
-            f"(multicast scouting {'on' if settings.zenoh_multicast_scouting else 'off'}), "
+            f"{prog}: REST on {service.url} (OpenAPI {service.url}/docs), {zenoh_line}, "
             f"database {_safe_url(settings.database_url)}"
+            + ("" if service.with_workers else "; assessments by `quaketag worker` processes")
         )
         while not stop.wait(0.5):
             pass
         name = signal.Signals(received[0]).name if received else "stop"
-        announce(f"quaketag serve: {name} received, shutting down")
+        announce(f"{prog}: {name} received, shutting down")
     finally:
         service.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    announce("quaketag serve: stopped")
+    announce(f"{prog}: stopped")
     return 0
 
 

@@ -124,6 +124,28 @@ class Settings(BaseSettings):
         description="overrides of the assessment chain's config, by step name",
     )
 
+    # --- scale-out (quaketag api / quaketag worker) ------------------------------
+    worker_name: str | None = Field(
+        None,
+        max_length=128,
+        description="this worker's lease owner name; default <hostname>-<pid>",
+    )
+    worker_lease_s: float = Field(
+        15.0, gt=0, description="a building's lease lasts this long unless its worker renews it, s"
+    )
+    worker_poll_s: float = Field(
+        0.5, gt=0, description="a worker polls for new chunks and renews its leases this often, s"
+    )
+    worker_lookback_s: float = Field(
+        10.0,
+        gt=0,
+        description="a worker re-reads chunks received this long before its cursor (commits "
+        "that land late), s",
+    )
+    worker_heartbeat_file: Path | None = Field(
+        None, description="a file the worker touches every poll (container healthcheck)"
+    )
+
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
     @classmethod
     def _split_endpoints(cls, value: object) -> object:

@@ -13,6 +13,7 @@ when the two disagree):
                     in the wire's stored layout (:func:`service.wire.decode_payload`);
 ``events``          detected events of a building (start, end, status);
 ``assessments``     CONTRACT §3 results of an event, with the chain's provenance.
+``building_leases`` which worker owns a building (``quaketag worker``), until when.
 
 Times are timezone-aware UTC (:class:`UTCDateTime`); sample stamps are int64
 UNIX epoch nanoseconds, as on the wire.
@@ -230,3 +231,25 @@ class Assessment(Base):
         Index("ix_assessments_building_created", "building_id", "created_at"),
         CheckConstraint("tag IN (" + ", ".join(f"'{t}'" for t in TAGS) + ")", name="tag"),
     )
+
+
+class BuildingLease(Base):
+    """Which worker owns a building's detection and assessment, until when (``quaketag worker``).
+
+    A worker owns a building while ``owner`` is its name; it renews
+    ``lease_expires_at`` every poll. Another worker takes the building over
+    only once the lease has expired (:mod:`service.store.leases`). ``owner``
+    null: released, free to take.
+    """
+
+    __tablename__ = "building_leases"
+
+    building_id: Mapped[str] = mapped_column(
+        ForeignKey("buildings.building_id", ondelete="CASCADE"), primary_key=True
+    )
+    owner: Mapped[str | None] = mapped_column(String(128))
+    lease_expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    acquired_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+    __table_args__ = (Index("ix_building_leases_owner", "owner"),)

@@ -1,0 +1,134 @@
+"""Building leases: each building is owned by at most one ``quaketag worker`` at a time.
+
+A lease is a row of ``building_leases`` (:class:`~service.store.models.BuildingLease`).
+Every change is ONE conditional ``UPDATE``, atomic on SQLite (one writer at a
+time) and on PostgreSQL (the row lock makes a concurrent update re-check its
+``WHERE``), so no two workers can both win:
+
+- :func:`acquire`: ``UPDATE ... SET owner = me WHERE building_id = b AND
+  (owner = me OR owner IS NULL OR lease_expires_at < now)`` after inserting the
+  row if it is missing (``INSERT ... ON CONFLICT DO NOTHING``);
+- :func:`renew`: ``UPDATE ... WHERE owner = me``, every poll, all of a worker's
+  buildings at once; a worker that was slow but whose lease nobody took keeps it;
+- :func:`release`: ``owner = NULL`` once the worker has nothing left to do;
+- :func:`hold_for_write`: inside the transaction of an event or assessment
+  write, ``UPDATE ... WHERE building_id = b AND owner = me``; 0 rows means the
+  building moved to another worker and the write is rolled back. On
+  PostgreSQL the updated row stays locked until that transaction commits, so a
+  takeover waits for the write in progress.
+
+Times are the workers' UTC clocks: hosts must be NTP-synchronised to well
+under ``lease_s`` (the deployment default is 15 s).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from datetime import datetime, timedelta
+
+from sqlalchemy import or_, select, update
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.orm import Session
+
+from service.store.models import BuildingLease
+
+
+def _insert(session: Session):
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        return postgresql.insert(BuildingLease)
+    if dialect == "sqlite":
+        return sqlite.insert(BuildingLease)
+    raise ValueError(f"leases support sqlite and postgresql, not the {dialect!r} dialect")
+
+
+def acquire(session: Session, building_id: str, owner: str, now: datetime, lease_s: float) -> bool:
+    """Take (or keep) ``building_id`` for ``owner`` if it is free or expired; commits."""
+    expires = now + timedelta(seconds=lease_s)
+    session.execute(
+        _insert(session)
+        .values(
+            building_id=building_id,
+            owner=None,
+            lease_expires_at=now,
+            heartbeat_at=now,
+            acquired_at=now,
+        )
+        .on_conflict_do_nothing(index_elements=["building_id"])
+    )
+    result = session.execute(
+        update(BuildingLease)
+        .where(
+            BuildingLease.building_id == building_id,
+            or_(
+                BuildingLease.owner == owner,
+                BuildingLease.owner.is_(None),
+                BuildingLease.lease_expires_at < now,
+            ),
+        )
+        .values(owner=owner, lease_expires_at=expires, heartbeat_at=now, acquired_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    session.commit()
+    return result.rowcount == 1
+
+
+def renew(session: Session, owner: str, now: datetime, lease_s: float) -> set[str]:
+    """Extend every lease ``owner`` holds; commits; the buildings it still owns."""
+    session.execute(
+        update(BuildingLease)
+        .where(BuildingLease.owner == owner)
+        .values(lease_expires_at=now + timedelta(seconds=lease_s), heartbeat_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    session.commit()
+    return owned(session, owner)
+
+
+def owned(session: Session, owner: str) -> set[str]:
+    """The buildings ``owner`` holds now."""
+    return set(
+        session.scalars(select(BuildingLease.building_id).where(BuildingLease.owner == owner))
+    )
+
+
+def expired(session: Session, owner: str, now: datetime) -> list[str]:
+    """Buildings another worker held and did not renew: theirs to take over."""
+    return list(
+        session.scalars(
+            select(BuildingLease.building_id)
+            .where(
+                BuildingLease.owner.is_not(None),
+                BuildingLease.owner != owner,
+                BuildingLease.lease_expires_at < now,
+            )
+            .order_by(BuildingLease.building_id)
+        )
+    )
+
+
+def release(session: Session, building_ids: Iterable[str], owner: str, now: datetime) -> None:
+    """Give buildings up (only those ``owner`` still holds); commits."""
+    ids = list(building_ids)
+    if not ids:
+        return
+    session.execute(
+        update(BuildingLease)
+        .where(BuildingLease.building_id.in_(ids), BuildingLease.owner == owner)
+        .values(owner=None, lease_expires_at=now, heartbeat_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    session.commit()
+
+
+def hold_for_write(
+    session: Session, building_id: str, owner: str, now: datetime, lease_s: float
+) -> bool:
+    """In the caller's transaction (no commit): renew and lock the lease if ``owner`` holds it."""
+    result = session.execute(
+        update(BuildingLease)
+        .where(BuildingLease.building_id == building_id, BuildingLease.owner == owner)
+        .values(lease_expires_at=now + timedelta(seconds=lease_s), heartbeat_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    return result.rowcount == 1

@@ -1,0 +1,383 @@
+"""Scale-out workers (``quaketag worker``): the store is the queue, leases say who owns a building.
+
+Design (module ``service.worker`` runs it): the API processes only store
+(HTTP ingest, and zenoh ingest when they subscribe); every worker process
+polls the store and runs detection and assessment for the buildings it owns.
+
+- :class:`StorePoller`, every ``worker_poll_s``: renews the worker's leases
+  (:func:`service.store.leases.renew`), drops the state of any building that
+  moved to another worker, reads the keys of chunks received since its cursor
+  (minus ``worker_lookback_s``, for transactions that commit after a later
+  one; keys already seen are skipped), tries to :func:`~service.store.leases.acquire`
+  the buildings they belong to and those whose owner stopped renewing
+  (:func:`~service.store.leases.expired`), and feeds the owned buildings'
+  chunks to :class:`OwnedWorkers` as ingest would. A building it has just
+  acquired is fed from its stored history (chunks received in the last
+  ``buffer_s``), so a takeover rebuilds the dead owner's state from the store.
+  A worker that holds more buildings than the least loaded other live worker
+  leaves new buildings to it for a poll (the buildings spread).
+- :class:`OwnedWorkers` is :class:`~service.workers.manager.Workers` whose
+  store writes are guarded by the lease in the same transaction
+  (:func:`~service.store.leases.hold_for_write`): a worker that lost a
+  building cannot write its events or assessments. An event re-detected
+  after a takeover is the stored event of that start (within
+  ``coincidence_window_s``), not a new row, and its first assessment is
+  written only while the event is not ``assessed`` yet (``UPDATE events SET
+  status='assessed' WHERE id=? AND status<>'assessed'`` in the assessment's
+  transaction): each event is assessed exactly once whichever worker runs it
+  (re-assessments after late data within ``grace_s`` add rows, as in
+  ``quaketag serve``).
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import threading
+import time
+from collections import defaultdict
+from datetime import datetime, timedelta
+from pathlib import Path
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.store import leases, repository
+from service.store.db import session_scope
+from service.store.models import BuildingLease, Chunk, Device, Event, utc_now
+from service.wire import Frame, FrameKind, decode_payload
+from service.workers.assessment import load_reading
+from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
+from service.workers.manager import Workers, _utc
+
+log = logging.getLogger(__name__)
+
+
+class LeaseLost(RuntimeError):
+    """The building is owned by another worker now; the write was rolled back."""
+
+
+class OwnedWorkers(Workers):
+    """:class:`Workers` whose writes need the building's lease (module docstring)."""
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        config: WorkerConfig,
+        *,
+        owner: str,
+        lease_s: float,
+        **kwargs,
+    ) -> None:
+        super().__init__(sessions, config, **kwargs)
+        self.owner = owner
+        self.lease_s = lease_s
+
+    def drop(self, building_id: str) -> None:
+        """Forget a building's state (it moved to another worker); via the worker thread."""
+        self._queue.put(("drop", building_id))
+
+    def _handle(self, item: tuple) -> None:
+        if item[0] == "drop":
+            if self.buildings.pop(item[1], None) is not None:
+                log.info("%s: moved to another worker; its state here is dropped", item[1])
+            return
+        super()._handle(item)
+
+    def _worker(self, building_id: str) -> BuildingWorker:
+        worker = self.buildings.get(building_id)
+        if worker is None:
+            worker = BuildingWorker(building_id, self.config, _OwnedPort(self, building_id))
+            self.buildings[building_id] = worker
+        return worker
+
+    def _hold(self, session: Session, building_id: str) -> None:
+        if not leases.hold_for_write(session, building_id, self.owner, utc_now(), self.lease_s):
+            session.rollback()
+            raise LeaseLost(f"building {building_id!r} is no longer owned by {self.owner!r}")
+
+    def _run_job(self, job: AssessmentJob) -> None:
+        ok = False
+        try:
+            with session_scope(self.sessions) as session:
+                event = session.get(Event, job.event_id)
+                if job.attempt == 1 and event is not None and event.status == "assessed":
+                    log.info(
+                        "%s: event %s was assessed already (by an earlier owner); not re-run",
+                        job.building_id,
+                        job.event_id,
+                    )
+                    self.counts["already_assessed"] += 1
+                    ok = True
+                    return
+                reading = load_reading(session, job.building_id, job.start_ns, job.end_ns)
+            result = self._chain(reading)
+            with session_scope(self.sessions) as session:
+                written = self._save(session, job, result)
+            ok = True
+            if written is None:
+                self.counts["already_assessed"] += 1
+                log.info("%s: event %s was assessed meanwhile", job.building_id, job.event_id)
+                return
+            self.counts["assessments"] += 1
+            log.info(
+                "%s: event %s assessed by %s (run %d): tag %s, max peak IDR %s",
+                job.building_id,
+                job.event_id,
+                self.owner,
+                job.attempt,
+                written.tag,
+                written.max_peak_idr,
+            )
+        except LeaseLost as exc:
+            self.counts["lease_lost"] += 1
+            log.warning(
+                "%s: assessment of event %s not written: %s", job.building_id, job.event_id, exc
+            )
+        except Exception:
+            self.counts["failed_assessments"] += 1
+            log.exception("%s: assessment of event %s failed", job.building_id, job.event_id)
+            try:
+                with session_scope(self.sessions) as session:
+                    self._hold(session, job.building_id)
+                    repository.update_event(session, job.event_id, status="failed")
+            except Exception:
+                log.exception("could not mark event %s failed", job.event_id)
+        finally:
+            self._queue.put(("done", job.building_id, job.event_id, ok))
+            with self._idle:
+                self._busy -= 1
+                self._idle.notify_all()
+
+    def _save(self, session: Session, job: AssessmentJob, result: dict):
+        """Lease held, first assessment only while not assessed, then the row; one commit."""
+        self._hold(session, job.building_id)
+        if job.attempt == 1:
+            claimed = session.execute(
+                update(Event)
+                .where(Event.id == job.event_id, Event.status != "assessed")
+                .values(status="assessed", updated_at=utc_now())
+                .execution_options(synchronize_session=False)
+            )
+            if claimed.rowcount != 1:
+                session.commit()  # the lease renewal
+                return None
+        _, assessment = repository.save_assessment(
+            session, job.building_id, result, event_id=job.event_id
+        )
+        return assessment
+
+
+class _OwnedPort:
+    """A building worker's port whose event writes need the lease; re-detection adopts."""
+
+    def __init__(self, workers: OwnedWorkers, building_id: str) -> None:
+        self.workers = workers
+        self.building_id = building_id
+
+    def open_event(self, building_id: str, start_ns: int) -> int:
+        tolerance = timedelta(seconds=self.workers.config.coincidence_window_s)
+        start = _utc(start_ns)
+        with session_scope(self.workers.sessions) as session:
+            self.workers._hold(session, building_id)
+            existing = session.scalars(
+                select(Event)
+                .where(
+                    Event.building_id == building_id,
+                    Event.start_time >= start - tolerance,
+                    Event.start_time <= start + tolerance,
+                )
+                .order_by(Event.id)
+                .limit(1)
+            ).first()
+            if existing is not None:
+                session.commit()
+                log.info(
+                    "%s: event %s (%s) picked up from the store",
+                    building_id,
+                    existing.id,
+                    existing.status,
+                )
+                return existing.id
+            return repository.open_event(session, building_id, start).id
+
+    def close_event(self, event_id: int, end_ns: int) -> None:
+        with session_scope(self.workers.sessions) as session:
+            self.workers._hold(session, self.building_id)
+            event = session.get(Event, event_id)
+            if event is None:
+                session.rollback()
+                return
+            if event.status in ("assessed", "failed"):  # an earlier owner got further
+                session.commit()
+                return
+            repository.update_event(session, event_id, end_time=_utc(end_ns), status="closed")
+
+    def submit(self, job: AssessmentJob) -> None:
+        self.workers.submit(job)
+
+
+class StorePoller:
+    """Feeds :class:`OwnedWorkers` from the store for the buildings it leases (module docstring)."""
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        workers: OwnedWorkers,
+        *,
+        poll_s: float,
+        lookback_s: float,
+        history_s: float,
+        heartbeat_file: Path | None = None,
+        release_idle_s: float | None = None,
+    ) -> None:
+        self.sessions = sessions
+        self.workers = workers
+        self.owner = workers.owner
+        self.lease_s = workers.lease_s
+        self.poll_s = poll_s
+        self.lookback = timedelta(seconds=lookback_s)
+        self.history = timedelta(seconds=history_s)
+        self.heartbeat_file = heartbeat_file
+        self.release_idle_s = release_idle_s if release_idle_s is not None else 2 * self.lease_s
+        self.owned: set[str] = set()
+        self.wanted: set[str] = set()
+        self.seen: dict[tuple[str, int], datetime] = {}
+        self.cursor = utc_now() - self.history
+        self.last_fed: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="store-poller", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30.0)
+            self._thread = None
+
+    def release_all(self) -> None:
+        with session_scope(self.sessions) as session:
+            leases.release(session, self.owned, self.owner, utc_now())
+        self.owned.clear()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.poll_once()
+            except Exception:
+                log.exception("worker %s: poll failed; retrying", self.owner)
+            self._stop.wait(self.poll_s)
+
+    def poll_once(self) -> None:
+        now = utc_now()
+        with session_scope(self.sessions) as session:
+            still = leases.renew(session, self.owner, now, self.lease_s)
+            for building_id in self.owned - still:
+                log.warning("worker %s: lost building %s", self.owner, building_id)
+                self.workers.drop(building_id)
+            self.owned = still
+            rows = session.execute(
+                select(Chunk.device_id, Chunk.seq, Chunk.received_at, Device.building_id)
+                .join(Device, Device.device_id == Chunk.device_id)
+                .where(Chunk.received_at >= self.cursor - self.lookback)
+            ).all()
+            fresh: dict[str, list[tuple[str, int]]] = defaultdict(list)
+            for device_id, seq, received_at, building_id in rows:
+                if (device_id, seq) not in self.seen:
+                    self.seen[(device_id, seq)] = received_at
+                    fresh[building_id].append((device_id, seq))
+                if received_at > self.cursor:
+                    self.cursor = received_at
+            self.wanted |= set(fresh) - self.owned
+            self.wanted |= set(leases.expired(session, self.owner, now))
+            acquired = self._acquire(session, now)
+            for building_id in acquired:
+                self._feed_history(session, building_id, now)
+            for building_id, keys in fresh.items():
+                if building_id in self.owned and building_id not in acquired:
+                    self._feed(session, building_id, keys)
+            self._release_idle(session, now)
+        horizon = self.cursor - self.lookback
+        self.seen = {k: t for k, t in self.seen.items() if t >= horizon}
+        if self.heartbeat_file is not None:
+            self.heartbeat_file.touch()
+
+    def _acquire(self, session: Session, now: datetime) -> set[str]:
+        if not self.wanted:
+            return set()
+        loads = dict(
+            session.execute(
+                select(BuildingLease.owner, func.count())
+                .where(BuildingLease.owner.is_not(None), BuildingLease.lease_expires_at >= now)
+                .group_by(BuildingLease.owner)
+            ).all()
+        )
+        others = [n for owner, n in loads.items() if owner != self.owner]
+        acquired: set[str] = set()
+        candidates = list(self.wanted)
+        random.shuffle(candidates)
+        for building_id in candidates:
+            mine = len(self.owned)
+            if others and mine > min(others):
+                break  # the least loaded other worker takes it; if it is dead, its leases expire
+            if leases.acquire(session, building_id, self.owner, now, self.lease_s):
+                log.info("worker %s: owns building %s", self.owner, building_id)
+                self.owned.add(building_id)
+                acquired.add(building_id)
+            self.wanted.discard(building_id)  # taken by me, or another worker holds it
+        return acquired
+
+    def _feed_history(self, session: Session, building_id: str, now: datetime) -> None:
+        """A newly acquired building: its stored chunks of the last ``buffer_s`` (takeover)."""
+        since = now - self.history
+        for device in repository.devices_of_building(session, building_id):
+            chunks = session.scalars(
+                select(Chunk)
+                .where(Chunk.device_id == device.device_id, Chunk.received_at >= since)
+                .order_by(Chunk.seq)
+            ).all()
+            for chunk in chunks:
+                self.seen.setdefault((chunk.device_id, chunk.seq), chunk.received_at)
+            self._send(device, chunks, building_id)
+
+    def _feed(self, session: Session, building_id: str, keys: list[tuple[str, int]]) -> None:
+        by_device: dict[str, list[int]] = defaultdict(list)
+        for device_id, seq in keys:
+            by_device[device_id].append(seq)
+        for device_id, seqs in by_device.items():
+            device = session.get(Device, device_id)
+            chunks = session.scalars(
+                select(Chunk)
+                .where(Chunk.device_id == device_id, Chunk.seq.in_(seqs))
+                .order_by(Chunk.seq)
+            ).all()
+            self._send(device, chunks, building_id)
+
+    def _send(self, device: Device | None, chunks, building_id: str) -> None:
+        if device is None or not chunks:
+            return
+        frames = []
+        for chunk in chunks:
+            time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
+            frames.append(Frame(FrameKind.CHUNK, chunk.device_id, chunk.seq, time_ns, acc))
+        self.workers.on_ingest(device, frames)
+        self.last_fed[building_id] = time.monotonic()
+
+    def _release_idle(self, session: Session, now: datetime) -> None:
+        """Give back buildings with nothing left to follow (their worker state is gone)."""
+        active = set(self.workers.buildings.copy())  # copy(): atomic against the worker thread
+        idle_since = time.monotonic() - self.release_idle_s
+        done = [
+            b
+            for b in self.owned
+            if b not in active and self.last_fed.get(b, -float("inf")) < idle_since
+        ]
+        if done:
+            leases.release(session, done, self.owner, now)
+            for b in done:
+                self.owned.discard(b)
+                self.last_fed.pop(b, None)
+            log.info("worker %s: released %s (nothing left to follow)", self.owner, sorted(done))
