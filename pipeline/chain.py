@@ -148,7 +148,9 @@ def assess(
     With ``keep_records`` the result also holds ``records``: the fused floor accelerations
     on the building's synchronised time base (``starttime_s`` UNIX epoch s, ``fs_hz``,
     ``floor_acc_m_s2`` {floor: (n,) m/s^2 along the building axis, as steps 5-6 integrate
-    it}, floors without phones absent), for exports such as miniSEED. Not JSON: numpy arrays.
+    it}, floors without phones absent) and the floor displacements of step 6 over the shaking
+    window (``disp_starttime_s``, ``floor_disp_m`` {floor: (m,) m}, ``floor_source``
+    {floor: measured | interpolated | unknown}), for exports and the dashboard. Not JSON.
     """
     cfg = merge_config(config)
     building = reading.building
@@ -287,6 +289,10 @@ def assess(
             "fs_hz": fs,
             # what steps 5-6 integrated: the fusion, bridged through slip intervals
             "floor_acc_m_s2": {f: floor_acc[:, f].copy() for f in range(n_floors) if has_data[f]},
+            # step 6's floor displacements over the shaking window (spline-filled floors too)
+            "disp_starttime_s": t_start,
+            "floor_disp_m": {f: filled.disp_m[:, f].copy() for f in range(n_floors)},
+            "floor_source": dict(enumerate(filled.floor_source)),
         }
     return result
 

@@ -146,6 +146,12 @@ class FloorRecords:
     starttime_s: float
     fs: float
     acc_m_s2: Mapping[int, np.ndarray]
+    disp_starttime_s: float | None = None
+    """Start of the floor displacements (the shaking window), UNIX epoch s; same ``fs``."""
+    disp_m: Mapping[int, np.ndarray] = field(default_factory=dict)
+    """Floor displacement histories of the chain's step 6, m (every floor, NaN if unknown)."""
+    disp_source: Mapping[int, str] = field(default_factory=dict)
+    """Per floor: measured, interpolated (spline over height) or unknown."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.fs) and self.fs > 0):

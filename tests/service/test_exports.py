@@ -191,3 +191,31 @@ def test_cli_geojson_from_result_files(tmp_path):
     (feature,) = json.loads(out.read_text())["features"]
     assert feature["geometry"]["coordinates"] == [-118.25, 34.05]
     assert feature["properties"]["tag"] == "green"
+
+
+def test_floor_histories_are_decimated_to_a_plot_and_keep_unknowns_null(assessed, app):
+    n = 4500  # > 2 x MAX_HISTORY_POINTS: a step of 3
+    disp = {0: np.zeros(n), 1: np.linspace(0.0, 0.05, n), 2: np.full(n, np.nan)}
+    records = exports.FloorRecords(
+        "b17",
+        1_767_225_630.0,
+        200.0,
+        {0: np.zeros(n)},
+        disp_starttime_s=1_767_225_640.0,
+        disp_m=disp,
+        disp_source={0: "measured", 1: "interpolated", 2: "unknown"},
+    )
+    app.dependency_overrides[get_floor_records_source] = lambda: lambda _s, _a: records
+    r = assessed.get("/v1/buildings/b17/assessment/floors")
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert doc["starttime"] == "2026-01-01T00:00:40.000Z"
+    assert doc["sampling_rate_hz"] == pytest.approx(200.0 / 3)
+    assert [f["floor"] for f in doc["floors"]] == [0, 1, 2]
+    assert [f["source"] for f in doc["floors"]] == ["measured", "interpolated", "unknown"]
+    assert len(doc["floors"][1]["displacement_m"]) == 1500
+    assert doc["floors"][1]["displacement_m"][-1] == pytest.approx(disp[1][::3][-1], abs=1e-6)
+    assert all(v is None for v in doc["floors"][2]["displacement_m"])
+    app.dependency_overrides[get_floor_records_source] = lambda: lambda _s, _a: some_records()
+    r = assessed.get("/v1/buildings/b17/assessment/floors")  # records without histories
+    assert r.status_code == 404 and r.json()["code"] == "no_floor_records"

@@ -8,12 +8,14 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.contract import ID_PATTERN
+from pipeline.times import iso_utc
 from pipeline.units import NS_PER_S
 from service import exports
 from service.api.deps import SessionDep
@@ -76,6 +78,9 @@ def recomputed_floor_records(
                     starttime_s=out["starttime_s"],
                     fs=out["fs_hz"],
                     acc_m_s2=out["floor_acc_m_s2"],
+                    disp_starttime_s=out["disp_starttime_s"],
+                    disp_m=out["floor_disp_m"],
+                    disp_source=out["floor_source"],
                 )
     _RECORDS_CACHE[key] = records
     while len(_RECORDS_CACHE) > _RECORDS_CACHE_SIZE:
@@ -197,6 +202,45 @@ def _records(
 
 
 _RECORD_ERRORS = {404: {"description": "no such building, no assessment, or no floor records"}}
+
+MAX_HISTORY_POINTS = 2000
+"""Samples per floor in ``/assessment/floors`` (decimated by an integer step: a plot's worth)."""
+
+
+@router.get(
+    "/v1/buildings/{building_id}/assessment/floors",
+    summary="Floor displacement histories of the latest assessment (for plots)",
+    description="Each floor's displacement over the shaking window as the chain's step 6 "
+    "computed it (m; `source` measured, interpolated over height, or unknown: all null), "
+    f"decimated by a whole step to at most {MAX_HISTORY_POINTS} points. Recomputed from the "
+    "stored chunks on first request (a few seconds), then cached.",
+    responses=_RECORD_ERRORS,
+)
+def floor_histories(building_id: BuildingId, session: SessionDep, source: FloorRecordsDep) -> dict:
+    _, records = _records(session, building_id, source)
+    if records.disp_starttime_s is None or not records.disp_m:
+        raise NotFound(
+            f"the latest assessment of building {building_id!r} has no displacement histories",
+            code="no_floor_records",
+        )
+    n = max(len(d) for d in records.disp_m.values())
+    step = max(1, -(-n // MAX_HISTORY_POINTS))
+    floors = []
+    for floor in sorted(records.disp_m):
+        d = np.asarray(records.disp_m[floor], dtype=float)[::step]
+        floors.append(
+            {
+                "floor": floor,
+                "source": records.disp_source.get(floor, "unknown"),
+                "displacement_m": [None if not np.isfinite(v) else round(float(v), 6) for v in d],
+            }
+        )
+    return {
+        "building_id": building_id,
+        "starttime": iso_utc(records.disp_starttime_s),
+        "sampling_rate_hz": records.fs / step,
+        "floors": floors,
+    }
 
 
 @router.get(

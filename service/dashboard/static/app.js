@@ -121,6 +121,17 @@
     }
   }
 
+  // Floor displacement histories: recomputed by the service on first request, so slow once;
+  // a failure only hides the plot.
+  async function historyOf(enc) {
+    try {
+      return await getJSON(`v1/buildings/${enc}/assessment/floors`);
+    } catch (err) {
+      if (err.status >= 400 && err.status < 600) return null;
+      throw err;
+    }
+  }
+
   function routeBuildingId() {
     const match = window.location.hash.match(/^#\/buildings\/(.+)$/);
     return match ? decodeURIComponent(match[1]) : null;
@@ -129,12 +140,13 @@
   async function loadDetail(id) {
     if (!ID_PATTERN.test(id)) return { id, invalid: true };
     const enc = encodeURIComponent(id);
-    const [building, assessment, events] = await Promise.all([
+    const [building, assessment, events, history] = await Promise.all([
       getJSON(`v1/buildings/${enc}`),
       assessmentOf(enc),
       getJSON(`v1/events?building_id=${enc}&limit=20`),
+      historyOf(enc),
     ]);
-    return { id, building, assessment: assessment.doc, assessmentError: assessment.error, events: events || [] };
+    return { id, building, assessment: assessment.doc, assessmentError: assessment.error, events: events || [], history };
   }
 
   async function poll() {
@@ -397,7 +409,9 @@
         h("figure", { class: "plot" }, driftProfile(a.stories, b.story_heights_m, limits), h("figcaption", { text: "Story peak drift over height with its 90 % band; dashed lines are the tag limits." })),
         h("figure", { class: "plot" }, displacementProfile(a.floors, b.story_heights_m), h("figcaption", { text: "Peak horizontal displacement of each floor during the event." })),
       ),
-      h("p", { class: "note", id: "history-note", text: "Displacement history over time: not available, the service keeps each floor's peak only (not its fused record)." }),
+      d.history
+        ? h("figure", { class: "plot wide" }, displacementHistory(d.history), h("figcaption", { text: "Floor displacement over the shaking window (the chain's step 6; dashed: floors interpolated over height)." }))
+        : h("p", { class: "note", id: "history-note", text: "Displacement history over time: not available for this assessment (no stored data in its window)." }),
       h("h3", { text: "Stories" }),
       storiesTable(a.stories),
       h("h3", { text: "Floors and phones" }),
@@ -562,6 +576,52 @@
       } else {
         g.append(s("title", { text: `floor ${f.floor}: ${mm(f.peak_displacement_m)}` }), s("circle", { cx: x(f.peak_displacement_m), cy: y(elev[f.floor]), r: 5 }));
       }
+      svg.append(g);
+    }
+    return svg;
+  }
+
+  function displacementHistory(hist) {
+    const W = 660;
+    const H = 260;
+    const m = { l: 52, r: 80, t: 14, b: 36 };
+    const iw = W - m.l - m.r;
+    const ih = H - m.t - m.b;
+    const n = Math.max(...hist.floors.map((f) => f.displacement_m.length), 2);
+    const dur = (n - 1) / hist.sampling_rate_hz;
+    let ymax = 0.001;
+    for (const f of hist.floors) for (const v of f.displacement_m) if (v !== null) ymax = Math.max(ymax, Math.abs(v));
+    ymax *= 1.1;
+    const x = (k) => m.l + (k / (n - 1)) * iw;
+    const y = (v) => m.t + (0.5 - v / (2 * ymax)) * ih;
+    const svg = s("svg", { id: "displacement-history", viewBox: `0 0 ${W} ${H}`, role: "img", "aria-labelledby": "hist-title" });
+    svg.append(s("title", { id: "hist-title", text: "Floor displacement histories" }));
+    const axis = s("g", { class: "axis" });
+    axis.append(
+      s("line", { x1: m.l, x2: m.l + iw, y1: y(0), y2: y(0) }),
+      s("line", { x1: m.l, x2: m.l, y1: m.t, y2: m.t + ih }),
+      s("text", { x: m.l - 6, y: y(ymax / 1.1) + 4, "text-anchor": "end", text: `${+(ymax / 1.1 * 1000).toFixed(0)} mm` }),
+      s("text", { x: m.l - 6, y: y(-ymax / 1.1) + 4, "text-anchor": "end", text: `-${+(ymax / 1.1 * 1000).toFixed(0)}` }),
+      s("text", { x: m.l + iw / 2, y: H - 6, "text-anchor": "middle", text: `time (s) from ${utc(hist.starttime)}` }),
+    );
+    const step = niceStep(dur, 6);
+    for (let t = 0; t <= dur + 1e-9; t += step) {
+      const px = m.l + (t / dur) * iw;
+      axis.append(s("line", { x1: px, x2: px, y1: m.t + ih, y2: m.t + ih + 4 }), s("text", { x: px, y: m.t + ih + 16, "text-anchor": "middle", text: `${+t.toFixed(1)}` }));
+    }
+    svg.append(axis);
+    const top = Math.max(...hist.floors.map((f) => f.floor), 1);
+    for (const f of hist.floors) {
+      const pts = [];
+      f.displacement_m.forEach((v, k) => { if (v !== null) pts.push(`${x(k).toFixed(1)},${y(v).toFixed(1)}`); });
+      if (pts.length < 2) continue;
+      const hue = Math.round(220 - (200 * f.floor) / top);
+      const g = s("g", { class: `history-floor ${f.source}`, "data-floor": f.floor });
+      g.append(
+        s("title", { text: `floor ${f.floor} (${f.source})` }),
+        s("polyline", { points: pts.join(" "), stroke: `hsl(${hue},70%,40%)`, "stroke-dasharray": f.source === "measured" ? "" : "4 3" }),
+        s("text", { x: m.l + iw + 6, y: m.t + 12 + 14 * (top - f.floor), fill: `hsl(${hue},70%,35%)`, text: `F${f.floor}${f.source === "measured" ? "" : " (interp.)"}` }),
+      );
       svg.append(g);
     }
     return svg;
