@@ -162,8 +162,12 @@ class Service:
         self.stop()
 
 
-def run(service: Service, *, announce=print, prog: str = "quaketag serve") -> int:
-    """Start ``service``, serve until SIGINT or SIGTERM, stop cleanly; exit status 0."""
+def run_until_signalled(service, describe, *, announce=print, prog: str) -> int:
+    """Start ``service``, announce ``describe()``, run until SIGINT or SIGTERM, stop cleanly.
+
+    ``service`` has ``start()`` and ``stop()`` (a :class:`Service` or a worker service);
+    the exit status is 0.
+    """
     stop = threading.Event()
     received: list[int] = []
 
@@ -174,6 +178,23 @@ def run(service: Service, *, announce=print, prog: str = "quaketag serve") -> in
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         service.start()
+        announce(f"{prog}: {describe()}")
+        while not stop.wait(0.5):
+            pass
+        name = signal.Signals(received[0]).name if received else "stop"
+        announce(f"{prog}: {name} received, shutting down")
+    finally:
+        service.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    announce(f"{prog}: stopped")
+    return 0
+
+
+def run(service: Service, *, announce=print, prog: str = "quaketag serve") -> int:
+    """``quaketag serve`` / ``quaketag api``: :func:`run_until_signalled` with its banner."""
+
+    def describe() -> str:
         settings = service.settings
         zenoh_line = (
             f"zenoh listening on {', '.join(settings.zenoh_listen)}"
@@ -186,21 +207,13 @@ def run(service: Service, *, announce=print, prog: str = "quaketag serve") -> in
             if service.with_zenoh
             else "zenoh off"
         )
-        announce(
-            f"{prog}: REST on {service.url} (OpenAPI {service.url}/docs), {zenoh_line}, "
+        return (
+            f"REST on {service.url} (OpenAPI {service.url}/docs), {zenoh_line}, "
             f"database {_safe_url(settings.database_url)}"
             + ("" if service.with_workers else "; assessments by `quaketag worker` processes")
         )
-        while not stop.wait(0.5):
-            pass
-        name = signal.Signals(received[0]).name if received else "stop"
-        announce(f"{prog}: {name} received, shutting down")
-    finally:
-        service.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    announce(f"{prog}: stopped")
-    return 0
+
+    return run_until_signalled(service, describe, announce=announce, prog=prog)
 
 
 def service_zenoh_config(settings: Settings):

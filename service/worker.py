@@ -21,14 +21,13 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-import signal
 import socket
-import threading
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
 from typing import Any
 
 from service import migrations
+from service.serve import run_until_signalled
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.workers.assessment import pool_init, warm_up
@@ -146,23 +145,11 @@ class WorkerService:
 
 def run(service: WorkerService, *, announce=print) -> int:
     """Start the worker, work until SIGINT or SIGTERM, stop cleanly; exit status 0."""
-    stop = threading.Event()
-    previous = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        service.start()
+
+    def describe() -> str:
         s = service.settings
-        announce(
-            f"quaketag worker {service.name}: polling the store every {s.worker_poll_s:g} s, "
-            f"leases of {s.worker_lease_s:g} s"
-        )
-        while not stop.wait(0.5):
-            pass
-        announce(f"quaketag worker {service.name}: stopping")
-    finally:
-        service.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    announce(f"quaketag worker {service.name}: stopped")
-    return 0
+        return f"polling the store every {s.worker_poll_s:g} s, leases of {s.worker_lease_s:g} s"
+
+    return run_until_signalled(
+        service, describe, announce=announce, prog=f"quaketag worker {service.name}"
+    )
