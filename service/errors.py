@@ -94,6 +94,16 @@ class Conflict(ServiceError):
     code = "conflict"
 
 
+class TooManyRequests(ServiceError):
+    """429: the device's token is over its ingest rate; ``Retry-After`` says when to retry."""
+
+    status_code = 429
+    code = "rate_limited"
+
+    def __init__(self, detail: str, *, retry_after_s: str) -> None:
+        super().__init__(detail, headers={"Retry-After": retry_after_s})
+
+
 class PayloadTooLarge(ServiceError):
     """413: the request body is over ``max_request_bytes``."""
 

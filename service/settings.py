@@ -74,6 +74,15 @@ class Settings(BaseSettings):
     )
 
     # --- ingest limits -----------------------------------------------------------
+    ingest_rate_chunks_per_s: float = Field(
+        50.0,
+        ge=0,
+        description="per device token: chunks (a noise window counts as one) per second "
+        "accepted over HTTP, a token bucket (service/ratelimit.py); 0 turns it off",
+    )
+    ingest_burst_chunks: int = Field(
+        600, ge=1, description="per device token: chunks accepted at once before the rate applies"
+    )
     max_request_bytes: int = Field(
         1024 * 1024, gt=0, description="largest accepted HTTP request body (413 beyond), bytes"
     )

@@ -21,6 +21,7 @@ from sqlalchemy import Engine
 from service import dashboard, migrations
 from service.api.routes import buildings, devices, events, exports, health, ingest
 from service.errors import PayloadTooLarge, install_exception_handlers
+from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.store.models import Device
@@ -76,6 +77,9 @@ def create_app(
     app.state.sessions = make_sessionmaker(engine)
     app.state.schema_head = migrations.head_revision()
     app.state.listeners = list(listeners)
+    app.state.rate_limiter = RateLimiter(
+        settings.ingest_rate_chunks_per_s, settings.ingest_burst_chunks
+    )
     app.state.notify_ingest = lambda device, frames: _notify(app, device, frames)
 
     install_exception_handlers(app)

@@ -4,7 +4,8 @@ The server side of HTTP is the REST API itself (:mod:`service.api.routes.ingest`
 Every request is answered after commit, so the answer is the acknowledgement:
 a chunk the service listed as ``accepted`` or ``duplicate`` is stored. A 4xx
 answer raises :class:`DeliveryError` with the service's ``detail``; a 503 or a
-connection error is retried a few times (the request is idempotent).
+connection error is retried a few times (the request is idempotent), and a 429 (the
+device's ingest rate) after the ``Retry-After`` it names.
 """
 
 from __future__ import annotations
@@ -21,6 +22,16 @@ from service.wire import Frame
 RETRIES = 3
 """Attempts per request on 503 or a connection error (idempotent by ``(device_id, seq)``)."""
 
+RATE_LIMIT_RETRIES = 10
+"""Attempts per request answered 429, each after its ``Retry-After`` (at most 30 s)."""
+
+
+def _retry_after_s(response: httpx.Response) -> float:
+    try:
+        return max(0.0, float(response.headers.get("Retry-After", "1")))
+    except ValueError:  # an HTTP date: wait a second and ask again
+        return 1.0
+
 
 class HttpSender:
     """Client side over the REST ingest routes; ``batch`` chunks per request at most."""
@@ -32,16 +43,25 @@ class HttpSender:
 
     def _post(self, path: str, device: DeviceRef, body: bytes) -> dict:
         headers = {"Authorization": f"Bearer {device.token}", "Content-Type": wire.MEDIA_TYPE}
-        for attempt in range(RETRIES):
+        attempt = limited = 0
+        while True:
             try:
                 response = self.client.post(path, content=body, headers=headers)
             except httpx.TransportError as exc:
-                if attempt == RETRIES - 1:
+                attempt += 1
+                if attempt == RETRIES:
                     raise DeliveryError(f"POST {path} for {device.device_id}: {exc}") from exc
-            else:
-                if response.status_code != 503 or attempt == RETRIES - 1:
-                    break
-            time.sleep(0.5 * (attempt + 1))
+                time.sleep(0.5 * attempt)
+                continue
+            if response.status_code == 429 and limited < RATE_LIMIT_RETRIES - 1:
+                limited += 1
+                time.sleep(min(30.0, _retry_after_s(response)))
+                continue
+            if response.status_code == 503 and attempt < RETRIES - 1:
+                attempt += 1
+                time.sleep(0.5 * attempt)
+                continue
+            break
         if response.status_code >= 400:
             try:
                 doc = response.json()

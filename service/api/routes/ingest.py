@@ -20,7 +20,8 @@ from fastapi import APIRouter, Header, Request
 from service import wire
 from service.api.deps import BodyDep, DeviceDep, NowNsDep, SessionDep, SettingsDep
 from service.api.schemas import IngestResult, NoiseResult, RejectedSeq
-from service.errors import Forbidden, UnsupportedMediaType, WireError
+from service.errors import Forbidden, TooManyRequests, UnsupportedMediaType, WireError
+from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store import repository
 from service.store.models import Device
@@ -52,6 +53,7 @@ _ERRORS = {
     413: {"description": "body over max_request_bytes"},
     415: {"description": "Content-Type neither JSON nor frames"},
     422: {"description": "a rule broken: NaN, lengths, stamps, limits (code names it)"},
+    429: {"description": "the device's token is over its ingest rate; see Retry-After"},
 }
 
 
@@ -85,6 +87,18 @@ def _check_frames(
         max_future_skew_s=settings.max_future_skew_s,
         max_past_age_s=settings.max_past_age_s,
     )
+
+
+def _rate_limit(request: Request, device: Device, n_chunks: int) -> None:
+    """429 with Retry-After when the device's token is over its rate (nothing is stored)."""
+    limiter: RateLimiter = request.app.state.rate_limiter
+    wait_s = limiter.take(device.token_hash, n_chunks)
+    if wait_s is not None:
+        raise TooManyRequests(
+            f"device {device.device_id!r} is over its ingest rate of "
+            f"{limiter.rate:g} chunks/s (burst {limiter.burst:g}); {n_chunks} chunk(s) refused",
+            retry_after_s=limiter.retry_after_header(wait_s),
+        )
 
 
 def _notify(request: Request, device: Device, frames: Sequence[Frame]) -> None:
@@ -126,6 +140,7 @@ def ingest_chunks(
             max_frames=settings.max_chunks_per_request,
         )
     _check_frames(frames, FrameKind.CHUNK, device, settings, now_ns)
+    _rate_limit(request, device, len(frames))
     report = repository.store_chunks(session, device.device_id, frames)
     _notify(request, device, report.accepted_frames)
     return IngestResult(
@@ -164,6 +179,7 @@ def ingest_noise(
     else:
         frame = wire.decode_frame(body, max_samples=settings.max_noise_samples)
     _check_frames([frame], FrameKind.NOISE, device, settings, now_ns)
+    _rate_limit(request, device, 1)
     profile = repository.store_noise(session, device.device_id, frame)
     _notify(request, device, [frame])
     return NoiseResult(
