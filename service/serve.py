@@ -48,7 +48,30 @@ log = logging.getLogger(__name__)
 STARTUP_TIMEOUT_S = 30.0
 
 
-class Service:
+class _Lifecycle:
+    """What every long-running part shares: its chain pool and engine are released last,
+    and it is a context manager (``with Service(...) as svc``). Subclasses set ``_pool``
+    and ``engine`` and implement ``start`` and ``stop``."""
+
+    _pool: Any = None
+    engine: Any = None
+
+    def _release_pool_and_engine(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self.engine is not None:
+            self.engine.dispose()
+            self.engine = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.stop()
+
+
+class Service(_Lifecycle):
     """One running quaketag service (module docstring); a context manager."""
 
     def __init__(
@@ -148,18 +171,7 @@ class Service:
             self.zenoh = None
         if self.workers is not None:
             self.workers.stop()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-        if self.engine is not None:
-            self.engine.dispose()
-            self.engine = None
-
-    def __enter__(self) -> Service:
-        return self.start()
-
-    def __exit__(self, *_exc: Any) -> None:
-        self.stop()
+        self._release_pool_and_engine()
 
 
 def run_until_signalled(service, describe, *, announce=print, prog: str) -> int:

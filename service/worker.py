@@ -24,10 +24,9 @@ import os
 import socket
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
-from typing import Any
 
 from service import migrations
-from service.serve import run_until_signalled
+from service.serve import _Lifecycle, run_until_signalled
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.workers.assessment import pool_init, warm_up
@@ -44,7 +43,7 @@ def default_worker_name() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-class WorkerService:
+class WorkerService(_Lifecycle):
     """One ``quaketag worker`` process (module docstring); a context manager."""
 
     def __init__(
@@ -129,18 +128,7 @@ class WorkerService:
             except Exception:
                 log.exception("worker %s: could not release its leases", self.name)
             self.poller = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-        if self.engine is not None:
-            self.engine.dispose()
-            self.engine = None
-
-    def __enter__(self) -> WorkerService:
-        return self.start()
-
-    def __exit__(self, *_exc: Any) -> None:
-        self.stop()
+        self._release_pool_and_engine()
 
 
 def run(service: WorkerService, *, announce=print) -> int:
