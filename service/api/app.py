@@ -19,7 +19,7 @@ from pydantic.json_schema import models_json_schema
 from sqlalchemy import Engine
 
 from service import dashboard, migrations
-from service.api.routes import buildings, devices, events, exports, health, ingest
+from service.api.routes import buildings, devices, events, exports, gaps, health, ingest
 from service.errors import PayloadTooLarge, install_exception_handlers
 from service.ratelimit import RateLimiter
 from service.settings import Settings
@@ -84,7 +84,7 @@ def create_app(
 
     install_exception_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
-    for module in (health, buildings, devices, ingest, events, exports):
+    for module in (health, buildings, devices, gaps, ingest, events, exports):
         app.include_router(module.router)
     dashboard.install(app)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

@@ -37,8 +37,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pipeline.units import NS_PER_S
 from service.settings import Settings
@@ -47,6 +48,9 @@ from service.wire import Frame
 from service.workers.buffer import DeviceStream
 from service.workers.coincidence import Interval, coincidences, qualifies
 from service.workers.detector import StaLta
+
+if TYPE_CHECKING:
+    from service.workers.recovery import StoredEvent
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +164,60 @@ class BuildingWorker:
         self.consumed_until_ns = -(2**62)
         """Triggers that started at or before this belong to an earlier event."""
         self.last_data_wall_s = -math.inf
+
+    # --------------------------------------------------------------- recovery
+
+    def resume(self, events: Sequence[StoredEvent], consumed_until_ns: int) -> None:
+        """Take up the store's unfinished events after a restart (:mod:`service.workers.recovery`).
+
+        The ``open`` event is followed again from its stored start (the history
+        fed next brings its triggers back); ``closed`` ones wait for their
+        assessment with the window of their stored start and end. Events this
+        worker follows already are left alone. Call it before the history.
+        """
+        c = self.config
+        followed = {ev.event_id for ev in self.past}
+        if self.event is not None:
+            followed.add(self.event.event_id)
+        self.consumed_until_ns = max(self.consumed_until_ns, consumed_until_ns)
+        for stored in events:
+            if stored.event_id in followed:
+                continue
+            if stored.status == "open" and self.event is None:
+                self.event = EventState(
+                    start_ns=stored.start_ns,
+                    activity_end_ns=stored.start_ns,
+                    devices=set(),
+                    event_id=stored.event_id,
+                )
+                log.info(
+                    "%s: open event %s resumed from the store", self.building_id, stored.event_id
+                )
+                continue
+            end_ns = stored.end_ns if stored.end_ns is not None else stored.start_ns
+            if stored.status == "open":  # a second open event: the store's state was odd
+                log.warning(
+                    "%s: event %s is open beside event %s; resumed as closed at its start",
+                    self.building_id,
+                    stored.event_id,
+                    self.event.event_id if self.event else None,
+                )
+            self.past.append(
+                EventState(
+                    start_ns=stored.start_ns,
+                    activity_end_ns=end_ns,
+                    devices=set(),
+                    event_id=stored.event_id,
+                    status="closed",
+                    close_reason="resumed from the store",
+                    window=(stored.start_ns - c.ns(c.pre_event_s), end_ns + c.ns(c.post_event_s)),
+                )
+            )
+            log.info(
+                "%s: closed event %s resumed from the store; it will be assessed",
+                self.building_id,
+                stored.event_id,
+            )
 
     # ------------------------------------------------------------------ input
 

@@ -22,6 +22,17 @@ Data flow::
   ``update_event(end_time, status="closed")`` at its end, ``save_assessment``
   (``assessed``) or ``update_event(status="failed")`` after the chain.
 
+- Restart recovery (:mod:`service.workers.recovery`): :meth:`Workers.recover`,
+  which :meth:`Workers.start` runs before the threads start and before
+  ingest does, takes up the store's unfinished events and feeds the history
+  the detector needs; ``quaketag worker`` does the same per building it
+  acquires (:meth:`Workers.resume`: the events and the history in one message).
+- The database down: a job's reads and its result transaction are retried
+  with exponential backoff (:data:`DB_RETRY_S`) until the database answers or
+  the service stops, so an outage delays an assessment and never fails it;
+  a worker-thread write (opening or closing an event) that fails is retried
+  at the next step, the building's state being left as before it.
+
 For tests, :meth:`Workers.drain` and :meth:`Workers.tick` drive everything
 synchronously in the caller's thread (no thread started, jobs run inline) with
 an injected clock.
@@ -40,14 +51,16 @@ from concurrent.futures.process import BrokenProcessPool
 from datetime import UTC, datetime
 from typing import Any
 
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from pipeline.units import NS_PER_S
 from service.store import repository
 from service.store.db import session_scope
-from service.store.models import Device
+from service.store.models import Device, utc_now
 from service.transport.base import DeviceInfo
 from service.wire import Frame, FrameKind
+from service.workers import recovery
 from service.workers.assessment import load_reading, run_chain
 from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
 
@@ -58,6 +71,10 @@ QUEUE_SIZE = 10_000
 
 QUEUE_PUT_TIMEOUT_S = 1.0
 """How long an ingest thread waits on a full queue before the message skips detection."""
+
+DB_RETRY_S = (0.5, 1.0, 2.0, 4.0, 8.0, 15.0, 30.0)
+"""Waits between attempts of a job's database work while the database is unreachable; the
+last one repeats until it answers (or the service stops)."""
 
 AssessFn = Callable[[Any, dict[str, Any]], dict[str, Any]]
 
@@ -113,9 +130,11 @@ class Workers:
 
     # ---------------------------------------------------------------- running
 
-    def start(self) -> None:
-        """Start the worker thread and the job thread."""
+    def start(self, *, recover: bool = True) -> None:
+        """Recover from the store (:meth:`recover`), then start the worker and job threads."""
         self._jobs = ThreadPoolExecutor(max_workers=1, thread_name_prefix="assess")
+        if recover:
+            self.recover()
         self._thread = threading.Thread(target=self._run, name="workers", daemon=True)
         self._thread.start()
 
@@ -130,7 +149,53 @@ class Workers:
         self._thread = None
         open_events = [b.building_id for b in self.buildings.values() if b.event is not None]
         if open_events:
-            log.warning("stopped with open events in %s (they stay open in the store)", open_events)
+            log.warning(
+                "stopped with open events in %s (they stay open in the store and are "
+                "resumed at the next start)",
+                open_events,
+            )
+
+    # ---------------------------------------------------------------- recovery
+
+    def recover(self) -> list[str]:
+        """Rebuild the state of every building with unfinished events or recent chunks.
+
+        Runs in the caller's thread before the worker thread starts (``quaketag serve``
+        calls it through :meth:`start`, before any ingest); the buildings recovered.
+        """
+        with session_scope(self.sessions) as session:
+            since = recovery.received_since(utc_now(), self.config)
+            building_ids = recovery.buildings_to_recover(session, since)
+            for building_id in building_ids:
+                plan = recovery.plan(session, building_id, self.config)
+                self._restore(plan, self.history_of(session, plan, since))
+        if building_ids:
+            log.info("recovered the state of %d building(s) from the store", len(building_ids))
+        return building_ids
+
+    @staticmethod
+    def history_of(
+        session: Session, plan: recovery.Plan, since: datetime
+    ) -> list[tuple[DeviceInfo, list[Frame]]]:
+        """The plan's history (:func:`recovery.history`) as the worker thread takes it."""
+        return [
+            (DeviceInfo.of(device), recovery.frames(chunks))
+            for device, chunks in recovery.history(
+                session, plan.building_id, received_since=since, from_ns=plan.history_from_ns
+            )
+        ]
+
+    def resume(self, plan: recovery.Plan, history: list[tuple[DeviceInfo, list[Frame]]]) -> None:
+        """Via the worker thread: a building's stored events and history, in one message."""
+        self._queue.put(("resume", plan, history))
+
+    def _restore(self, plan: recovery.Plan, history: list[tuple[DeviceInfo, list[Frame]]]) -> None:
+        """The stored events first, then the history, with no step in between: an event is
+        not due before its data is back, and the history is never late data to it."""
+        self._worker(plan.building_id).resume(plan.events, plan.consumed_until_ns)
+        for info, frames in history:
+            if frames:
+                self._data(info, frames)
 
     def _run(self) -> None:
         next_tick = self.clock()
@@ -183,6 +248,8 @@ class Workers:
         try:
             if kind == "data":
                 self._data(item[1], item[2])
+            elif kind == "resume":
+                self._restore(item[1], item[2])
             elif kind == "done":
                 _, building_id, event_id, ok = item
                 worker = self.buildings.get(building_id)
@@ -243,16 +310,42 @@ class Workers:
         else:
             self._jobs.submit(self._run_job, job)
 
+    def with_db_retry(self, work: Callable[[Session], Any], what: str) -> Any:
+        """``work(session)`` in a session of its own, again after :data:`DB_RETRY_S` waits
+        while the database is unreachable (``OperationalError``); gives up only on stop."""
+        attempt = 0
+        while True:
+            try:
+                with session_scope(self.sessions) as session:
+                    return work(session)
+            except OperationalError as exc:
+                wait_s = DB_RETRY_S[min(attempt, len(DB_RETRY_S) - 1)]
+                attempt += 1
+                self.counts["db_retries"] += 1
+                log.warning(
+                    "%s: the database is unavailable (%s); attempt %d again in %g s",
+                    what,
+                    type(exc.orig).__name__ if exc.orig is not None else "OperationalError",
+                    attempt + 1,
+                    wait_s,
+                )
+                if self._stopping.wait(wait_s):
+                    raise
+
     def _run_job(self, job: AssessmentJob) -> None:
         ok = False
+        what = f"{job.building_id}: event {job.event_id}"
         try:
-            with session_scope(self.sessions) as session:
-                reading = load_reading(session, job.building_id, job.start_ns, job.end_ns)
+            reading = self.with_db_retry(
+                lambda s: load_reading(s, job.building_id, job.start_ns, job.end_ns), what
+            )
             result = self._chain(reading)
-            with session_scope(self.sessions) as session:
-                _, assessment = repository.save_assessment(
-                    session, job.building_id, result, event_id=job.event_id
-                )
+            _, assessment = self.with_db_retry(
+                lambda s: repository.save_assessment(
+                    s, job.building_id, result, event_id=job.event_id
+                ),
+                what,
+            )
             ok = True
             self.counts["assessments"] += 1
             log.info(

@@ -12,8 +12,10 @@ polls the store and runs detection and assessment for the buildings it owns.
   the buildings they belong to and those whose owner stopped renewing
   (:func:`~service.store.leases.expired`), and feeds the owned buildings'
   chunks to :class:`OwnedWorkers` as ingest would. A building it has just
-  acquired is fed from its stored history (chunks received in the last
-  ``buffer_s``), so a takeover rebuilds the dead owner's state from the store.
+  acquired (at the worker's start or in a takeover) gets its unfinished
+  events back and is fed from its stored history (chunks received in the
+  last ``buffer_s``, and those of the unfinished events), so the dead owner's
+  state is rebuilt from the store (:mod:`service.workers.recovery`).
   A worker that holds more buildings than the least loaded other live worker
   leaves new buildings to it for a poll (the buildings spread).
 - :class:`OwnedWorkers` is :class:`~service.workers.manager.Workers` whose
@@ -45,10 +47,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.store import leases, repository
 from service.store.db import session_scope
 from service.store.models import BuildingLease, Chunk, Device, Event, utc_now
-from service.wire import Frame, FrameKind, decode_payload
+from service.workers import recovery
 from service.workers.assessment import load_reading
 from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
-from service.workers.manager import Workers, _utc
+from service.workers.manager import DB_RETRY_S, Workers, _utc
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +74,10 @@ class OwnedWorkers(Workers):
         super().__init__(sessions, config, **kwargs)
         self.owner = owner
         self.lease_s = lease_s
+
+    def start(self, *, recover: bool = False) -> None:
+        """Start the threads; recovery is per building, when :class:`StorePoller` acquires it."""
+        super().start(recover=recover)
 
     def drop(self, building_id: str) -> None:
         """Forget a building's state (it moved to another worker); via the worker thread."""
@@ -98,22 +104,27 @@ class OwnedWorkers(Workers):
 
     def _run_job(self, job: AssessmentJob) -> None:
         ok = False
+        what = f"{job.building_id}: event {job.event_id}"
+
+        def read(session: Session):
+            event = session.get(Event, job.event_id)
+            if job.attempt == 1 and event is not None and event.status == "assessed":
+                return None
+            return load_reading(session, job.building_id, job.start_ns, job.end_ns)
+
         try:
-            with session_scope(self.sessions) as session:
-                event = session.get(Event, job.event_id)
-                if job.attempt == 1 and event is not None and event.status == "assessed":
-                    log.info(
-                        "%s: event %s was assessed already (by an earlier owner); not re-run",
-                        job.building_id,
-                        job.event_id,
-                    )
-                    self.counts["already_assessed"] += 1
-                    ok = True
-                    return
-                reading = load_reading(session, job.building_id, job.start_ns, job.end_ns)
+            reading = self.with_db_retry(read, what)
+            if reading is None:
+                log.info(
+                    "%s: event %s was assessed already (by an earlier owner); not re-run",
+                    job.building_id,
+                    job.event_id,
+                )
+                self.counts["already_assessed"] += 1
+                ok = True
+                return
             result = self._chain(reading)
-            with session_scope(self.sessions) as session:
-                written = self._save(session, job, result)
+            written = self.with_db_retry(lambda s: self._save(s, job, result), what)
             ok = True
             if written is None:
                 self.counts["already_assessed"] += 1
@@ -264,12 +275,17 @@ class StorePoller:
         self.owned.clear()
 
     def _run(self) -> None:
+        failures = 0
         while not self._stop.is_set():
             try:
                 self.poll_once()
+                failures = 0
             except Exception:
-                log.exception("worker %s: poll failed; retrying", self.owner)
-            self._stop.wait(self.poll_s)
+                failures += 1
+                log.exception("worker %s: poll %d failed; retrying", self.owner, failures)
+            # exponential backoff while the database is down, capped at the jobs' longest wait
+            wait_s = self.poll_s if not failures else min(DB_RETRY_S[-1], self.poll_s * 2**failures)
+            self._stop.wait(wait_s)
 
     def poll_once(self) -> None:
         now = utc_now()
@@ -331,17 +347,15 @@ class StorePoller:
         return acquired
 
     def _feed_history(self, session: Session, building_id: str, now: datetime) -> None:
-        """A newly acquired building: its stored chunks of the last ``buffer_s`` (takeover)."""
-        since = now - self.history
-        for device in repository.devices_of_building(session, building_id):
-            chunks = session.scalars(
-                select(Chunk)
-                .where(Chunk.device_id == device.device_id, Chunk.received_at >= since)
-                .order_by(Chunk.seq)
-            ).all()
-            for chunk in chunks:
-                self.seen.setdefault((chunk.device_id, chunk.seq), chunk.received_at)
-            self._send(device, chunks, building_id)
+        """A newly acquired building (a start or a takeover): its unfinished events, then its
+        stored chunks of the last ``buffer_s`` and of those events (:mod:`.recovery`)."""
+        plan = recovery.plan(session, building_id, self.workers.config)
+        history = self.workers.history_of(session, plan, now - self.history)
+        for _, frames in history:
+            for frame in frames:
+                self.seen.setdefault((frame.device_id, frame.seq), now)
+        self.workers.resume(plan, history)
+        self.last_fed[building_id] = time.monotonic()
 
     def _feed(self, session: Session, building_id: str, keys: list[tuple[str, int]]) -> None:
         by_device: dict[str, list[int]] = defaultdict(list)
@@ -359,11 +373,7 @@ class StorePoller:
     def _send(self, device: Device | None, chunks, building_id: str) -> None:
         if device is None or not chunks:
             return
-        frames = []
-        for chunk in chunks:
-            time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
-            frames.append(Frame(FrameKind.CHUNK, chunk.device_id, chunk.seq, time_ns, acc))
-        self.workers.on_ingest(device, frames)
+        self.workers.on_ingest(device, recovery.frames(chunks))
         self.last_fed[building_id] = time.monotonic()
 
     def _release_idle(self, session: Session, now: datetime) -> None:

@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+import socket
+import subprocess
+import time
 import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from service import wire
 
@@ -14,6 +23,8 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 __all__ = ["TestClient"]
+
+REPO = Path(__file__).resolve().parents[2]
 
 ADMIN_KEY = "test-admin-key"
 T0_NS = 1_767_225_600 * 1_000_000_000
@@ -76,3 +87,73 @@ def make_frame(
     start = T0_NS + seq * n * step_ns if t0_ns is None else t0_ns
     acc = rng.normal(0.0, 0.02, size=(n, 3)) + np.array([0.0, 0.0, 9.81])
     return wire.Frame(kind, device_id, seq, start + step_ns * np.arange(n), acc)
+
+
+def small_building(root: Path, building_id: str) -> Path:
+    """A CONTRACT folder: 3 stories, 2 phones per floor, a 12 s stochastic motion (seed 7)."""
+    from clients.sim import groundmotion, scenario
+    from pipeline.units import G_TO_M_S2
+
+    doc = json.loads(
+        (resources.files("clients.sim") / "buildings" / "demo-4story.json").read_text()
+    )
+    doc.update(building_id=building_id, story_heights_m=doc["story_heights_m"][:3])
+    motion = groundmotion.stochastic_ground_motion(
+        duration_s=12.0, pga_m_s2=0.35 * G_TO_M_S2, seed=7
+    )
+    result = scenario.simulate_scenario(motion, doc, scenario.default_phones(3, 2), seed=7)
+    folder = scenario.write_scenario(result, root / building_id)
+    shutil.rmtree(folder / "truth")
+    return folder
+
+
+# --------------------------------------------------------------------------- processes
+
+
+@dataclass
+class Topology:
+    api_url: str
+    zenoh_endpoint: str
+    database_url: str
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    logs: dict[str, Path] = field(default_factory=dict)
+
+    def worker_names(self) -> dict[str, str]:
+        """Lease owner name (``<hostname>-<pid>``, the default) -> process key."""
+        host = socket.gethostname()
+        return {f"{host}-{p.pid}": k for k, p in self.procs.items() if k.startswith("worker")}
+
+    def log_tails(self) -> str:
+        out = []
+        for name, path in self.logs.items():
+            lines = path.read_text(errors="replace").splitlines()[-15:]
+            out.append(f"--- {name} ---\n" + "\n".join(lines))
+        return "\n".join(out)
+
+
+def start(topology: Topology, name: str, argv: list[str], env: dict, tmp_path: Path):
+    log = tmp_path / f"{name}.log"
+    topology.logs[name] = log
+    handle = log.open("w")
+    topology.procs[name] = subprocess.Popen(
+        argv,
+        env=env,
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=handle,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    handle.close()
+
+
+def wait_for(predicate, what: str, timeout_s: float, topology: Topology) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for name, proc in topology.procs.items():
+            if proc.poll() is not None and not getattr(proc, "killed_by_test", False):
+                pytest.fail(f"{name} exited with {proc.returncode}\n{topology.log_tails()}")
+        if predicate():
+            return
+        time.sleep(0.2)
+    pytest.fail(f"{what} not within {timeout_s:g} s\n{topology.log_tails()}")

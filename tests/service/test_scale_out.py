@@ -24,13 +24,10 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import httpx
@@ -39,12 +36,10 @@ import yaml
 from sqlalchemy import create_engine, text
 
 from clients.replay import replay
-from clients.sim import groundmotion, scenario
 from pipeline.chain import assess_folder
-from pipeline.units import G_TO_M_S2
 from service.demo import free_port
 from service.workers.assessment import POOL_TORCH_THREADS
-from tests.service.helpers import ADMIN_KEY
+from tests.service.helpers import ADMIN_KEY, Topology, small_building, start, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "deploy" / "docker-compose.yml"
@@ -79,17 +74,8 @@ def one_torch_thread():
 @pytest.fixture(scope="module")
 def buildings(tmp_path_factory) -> list[Path]:
     """Ten contract folders: one simulation under ten building ids and device ids."""
-    doc = json.loads(
-        (resources.files("clients.sim") / "buildings" / "demo-4story.json").read_text()
-    )
-    doc.update(building_id="so-00", story_heights_m=doc["story_heights_m"][:3])
-    motion = groundmotion.stochastic_ground_motion(
-        duration_s=12.0, pga_m_s2=0.35 * G_TO_M_S2, seed=7
-    )
-    result = scenario.simulate_scenario(motion, doc, scenario.default_phones(3, 2), seed=7)
     root = tmp_path_factory.mktemp("scale-out")
-    first = scenario.write_scenario(result, root / "so-00")
-    shutil.rmtree(first / "truth")
+    first = small_building(root, "so-00")
     folders = [first]
     for k in range(1, N_BUILDINGS):
         folders.append(copy_with_ids(first, root / f"so-{k:02d}", f"so-{k:02d}"))
@@ -124,27 +110,6 @@ def compose_services() -> dict:
     return yaml.safe_load(COMPOSE.read_text())["services"]
 
 
-@dataclass
-class Topology:
-    api_url: str
-    zenoh_endpoint: str
-    database_url: str
-    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
-    logs: dict[str, Path] = field(default_factory=dict)
-
-    def worker_names(self) -> dict[str, str]:
-        """Lease owner name (``<hostname>-<pid>``, the default) -> process key."""
-        host = socket.gethostname()
-        return {f"{host}-{p.pid}": k for k, p in self.procs.items() if k.startswith("worker")}
-
-    def log_tails(self) -> str:
-        out = []
-        for name, path in self.logs.items():
-            lines = path.read_text(errors="replace").splitlines()[-15:]
-            out.append(f"--- {name} ---\n" + "\n".join(lines))
-        return "\n".join(out)
-
-
 def local_env(service: dict, mapping: dict[str, str], extra: dict[str, str]) -> dict[str, str]:
     """The service's compose environment with host names and secrets mapped to this machine."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("QUAKETAG_")}
@@ -164,34 +129,6 @@ def local_command(service: dict, port: int | None = None) -> list[str]:
     if port is not None:
         args[args.index("--port") + 1] = str(port)
     return [sys.executable, "-m", "service.cli", *args]
-
-
-def start(topology: Topology, name: str, argv: list[str], env: dict, tmp_path: Path):
-    log = tmp_path / f"{name}.log"
-    topology.logs[name] = log
-    handle = log.open("w")
-    topology.procs[name] = subprocess.Popen(
-        argv,
-        env=env,
-        cwd=REPO,
-        stdin=subprocess.PIPE,
-        stdout=handle,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    handle.close()
-
-
-def wait_for(predicate, what: str, timeout_s: float, topology: Topology) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for name, proc in topology.procs.items():
-            if proc.poll() is not None and not getattr(proc, "killed_by_test", False):
-                pytest.fail(f"{name} exited with {proc.returncode}\n{topology.log_tails()}")
-        if predicate():
-            return
-        time.sleep(0.2)
-    pytest.fail(f"{what} not within {timeout_s:g} s\n{topology.log_tails()}")
 
 
 @pytest.fixture
