@@ -152,12 +152,20 @@ class Frame:
                 f"time_ns must hold integer nanoseconds, got dtype {time_ns.dtype}",
                 code="bad_stamps",
             )
-        if time_ns.size and (time_ns.min() < _INT64_MIN or time_ns.max() > _INT64_MAX):
+        if (
+            time_ns.dtype != _STAMP_DTYPE  # an int64 array holds nothing outside int64
+            and time_ns.size
+            and (time_ns.min() < _INT64_MIN or time_ns.max() > _INT64_MAX)
+        ):
             raise WireError("time_ns holds values outside int64", code="bad_stamps")
         time_ns = time_ns.astype(_STAMP_DTYPE, copy=False)
-        with np.errstate(over="ignore", invalid="ignore"):
-            acc = np.ascontiguousarray(np.asarray(self.acc_m_s2, dtype=np.float64))
-            acc32 = acc.astype(_SAMPLE_DTYPE)
+        if isinstance(self.acc_m_s2, np.ndarray) and self.acc_m_s2.dtype == _SAMPLE_DTYPE:
+            # decoded frames already hold float32: one copy, no float64 round trip
+            acc = acc32 = np.array(self.acc_m_s2, dtype=_SAMPLE_DTYPE, order="C", copy=True)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                acc = np.ascontiguousarray(np.asarray(self.acc_m_s2, dtype=np.float64))
+                acc32 = acc.astype(_SAMPLE_DTYPE)
         _check_samples(time_ns, acc, acc32, HARD_MAX_SAMPLES_PER_FRAME)
         object.__setattr__(self, "kind", kind)
         object.__setattr__(self, "seq", int(self.seq))
@@ -212,16 +220,16 @@ def _check_samples(
             f"acc_m_s2 has shape {acc.shape}; {n} stamps need ({n}, 3) samples",
             code="axis_length_mismatch",
         )
-    if not np.all(np.isfinite(acc32)):
+    if not np.isfinite(acc32).all():  # the method: a quarter of np.all's overhead
         bad = int(np.argmin(np.isfinite(acc32).all(axis=1)))
         raise WireError(
             f"sample {bad} is not finite as float32 ({acc[bad].tolist()})",
             code="non_finite_sample",
         )
     if n > 1:
-        steps = np.diff(time_ns)
-        if np.any(steps <= 0):
-            bad = int(np.argmax(steps <= 0))
+        backwards = time_ns[1:] <= time_ns[:-1]  # np.diff's overhead is most of a 1-s chunk's
+        if backwards.any():
+            bad = int(np.argmax(backwards))
             raise WireError(
                 f"stamps must increase inside a frame: time_ns[{bad + 1}] = "
                 f"{int(time_ns[bad + 1])} follows {int(time_ns[bad])}",
@@ -285,7 +293,8 @@ def _decode_at(buf: bytes | memoryview, offset: int, max_samples: int) -> tuple[
     time_ns = np.frombuffer(view, dtype=_STAMP_DTYPE, count=n, offset=stamps_at)
     acc = np.frombuffer(view, dtype=_SAMPLE_DTYPE, count=3 * n, offset=stamps_at + 8 * n)
     try:
-        frame = Frame(FrameKind(kind), device_id, seq, time_ns.copy(), acc.reshape(n, 3).copy())
+        # Frame copies float32 samples itself; the stamps are copied here (it keeps int64 as is)
+        frame = Frame(FrameKind(kind), device_id, seq, time_ns.copy(), acc.reshape(n, 3))
     except WireError as exc:
         exc.detail = f"{where}: {exc.detail}"
         raise

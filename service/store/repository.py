@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import math
 import secrets
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, select, text
+from sqlalchemy import delete, func, insert, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -37,6 +37,19 @@ from service.store.models import (
     utc_now,
 )
 from service.wire import Frame, FrameKind, WireError
+
+STORED_LOOKUP_BATCH = 500
+"""Pairs (or token hashes) per query when a batch looks up what is stored."""
+
+INGEST_DEVICE_COLUMNS = (
+    Device.device_id,
+    Device.building_id,
+    Device.floor,
+    Device.model,
+    Device.nominal_rate_hz,
+    Device.token_hash,
+)
+"""What :func:`devices_for_tokens` loads of a device."""
 
 TOKEN_BYTES = 32
 """Entropy of a device token (``secrets.token_urlsafe(32)``: 43 characters)."""
@@ -171,6 +184,44 @@ def device_for_token(session: Session, token: str) -> Device | None:
     return session.scalars(select(Device).where(Device.token_hash == hash_token(token))).first()
 
 
+def devices_for_tokens(
+    session: Session,
+    tokens: Iterable[str],
+    known: dict[str, tuple[tuple, Device]] | None = None,
+) -> dict[str, Device]:
+    """:func:`device_for_token` for many tokens in one query: ``{token: device}`` of the known.
+
+    For the ingest path, which reads only :data:`INGEST_DEVICE_COLUMNS`: the
+    devices come back as detached objects holding just those (``doc`` and the
+    times are not set). ``known`` (``{token_hash: (row, device)}``, the
+    caller's, kept between calls) reuses an object while the stored row still
+    has the same values: the query runs every call, so a rotated token or a
+    moved device is seen at once, but no ORM object is built per message
+    (their construction, and the garbage collection it drives, was most of
+    the cost of a batch).
+    """
+    known = {} if known is None else known
+    by_hash = {hash_token(t): t for t in set(tokens)}
+    found: dict[str, Device] = {}
+    hashes = sorted(by_hash)
+    names = [column.key for column in INGEST_DEVICE_COLUMNS]
+    hash_at = names.index("token_hash")
+    for i in range(0, len(hashes), STORED_LOOKUP_BATCH):
+        part = hashes[i : i + STORED_LOOKUP_BATCH]
+        rows = session.execute(select(*INGEST_DEVICE_COLUMNS).where(Device.token_hash.in_(part)))
+        for row in rows:
+            values = tuple(row)
+            token_hash = values[hash_at]
+            entry = known.get(token_hash)
+            if entry is None or entry[0] != values:
+                entry = known[token_hash] = (
+                    values,
+                    Device(**dict(zip(names, values, strict=True))),
+                )
+            found[by_hash[token_hash]] = entry[1]
+    return found
+
+
 def devices_of_building(session: Session, building_id: str) -> list[Device]:
     """The building's devices by floor, then id."""
     return list(
@@ -200,6 +251,8 @@ class IngestReport:
     duplicate: list[int] = field(default_factory=list)
     rejected: list[RejectedChunk] = field(default_factory=list)
     accepted_frames: list[Frame] = field(default_factory=list, repr=False)
+    outcomes: list[str] = field(default_factory=list, repr=False)
+    """Per frame, in the order given: ``accepted``, ``duplicate`` or ``rejected``."""
 
 
 def store_chunks(
@@ -219,68 +272,107 @@ def store_chunks(
     ``device_id``. A concurrent insert of the same seq is resolved by
     retrying the classification.
     """
-    for frame in frames:
-        if frame.kind is not FrameKind.CHUNK:
-            raise WireError(f"frame {frame.seq} is a {frame.kind.name.lower()}, not a chunk")
-        if frame.device_id != device_id:
-            raise Forbidden(
-                f"chunk {frame.seq} names device {frame.device_id!r}; "
-                f"the token is for {device_id!r}",
-                code="device_mismatch",
-            )
+    return store_chunks_of_devices(
+        session, {device_id: frames}, received_at=received_at, attempts=attempts
+    )[device_id]
+
+
+def store_chunks_of_devices(
+    session: Session,
+    frames_by_device: Mapping[str, Sequence[Frame]],
+    *,
+    received_at: datetime | None = None,
+    attempts: int = 3,
+) -> dict[str, IngestReport]:
+    """:func:`store_chunks` for several devices in ONE transaction; a report per device.
+
+    What a message transport uses for the chunks it received together (one
+    commit, one fsync, for all of them instead of one each); the rules per
+    chunk are :func:`store_chunks`'. Nothing is committed unless all is.
+    """
+    for device_id, frames in frames_by_device.items():
+        for frame in frames:
+            if frame.kind is not FrameKind.CHUNK:
+                raise WireError(f"frame {frame.seq} is a {frame.kind.name.lower()}, not a chunk")
+            if frame.device_id != device_id:
+                raise Forbidden(
+                    f"chunk {frame.seq} names device {frame.device_id!r}; "
+                    f"the token is for {device_id!r}",
+                    code="device_mismatch",
+                )
     received_at = received_at or utc_now()
     for attempt in range(attempts):
         try:
-            return _store_chunks_once(session, device_id, frames, received_at)
+            return _store_chunks_once(session, frames_by_device, received_at)
         except IntegrityError:
             session.rollback()
             if attempt == attempts - 1:
+                names = ", ".join(repr(d) for d in sorted(frames_by_device)[:3])
                 raise ServiceUnavailable(
-                    f"chunks of {device_id!r} are being stored concurrently; retry"
+                    f"chunks of {names} are being stored concurrently; retry"
                 ) from None
     raise AssertionError("unreachable")
 
 
 def _store_chunks_once(
-    session: Session, device_id: str, frames: Sequence[Frame], received_at: datetime
-) -> IngestReport:
-    seqs = sorted({f.seq for f in frames})
-    rows = session.execute(
-        select(Chunk.seq, Chunk.payload_sha256).where(
-            Chunk.device_id == device_id, Chunk.seq.in_(seqs)
-        )
-    )
-    stored: dict[int, str] = {seq: digest for seq, digest in rows}
-    report = IngestReport(device_id=device_id)
-    for frame in frames:
-        digest = frame.payload_sha256()
-        known = stored.get(frame.seq)
-        if known == digest:
-            report.duplicate.append(frame.seq)
-        elif known is not None:
-            report.rejected.append(
-                RejectedChunk(
-                    frame.seq, f"seq {frame.seq} is stored with a different payload (kept)"
+    session: Session, frames_by_device: Mapping[str, Sequence[Frame]], received_at: datetime
+) -> dict[str, IngestReport]:
+    keys = {(d, f.seq) for d, frames in frames_by_device.items() for f in frames}
+    devices = sorted(frames_by_device)
+    seqs = sorted({seq for _, seq in keys})
+    stored: dict[tuple[str, int], str] = {}
+    # device IN (...) AND seq IN (...), kept to the pairs asked for: a tenth of the time of a
+    # row-value IN on SQLite. A batch's phones send about the same seqs, so the superset stays
+    # small; the lists are cut to keep under SQLite's 32,766 parameters per statement.
+    for i in range(0, len(devices), STORED_LOOKUP_BATCH):
+        for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
+            rows = session.execute(
+                select(Chunk.device_id, Chunk.seq, Chunk.payload_sha256).where(
+                    Chunk.device_id.in_(devices[i : i + STORED_LOOKUP_BATCH]),
+                    Chunk.seq.in_(seqs[j : j + STORED_LOOKUP_BATCH]),
                 )
             )
-        else:
-            session.add(
-                Chunk(
-                    device_id=device_id,
-                    seq=frame.seq,
-                    t_first_ns=frame.t_first_ns,
-                    t_last_ns=frame.t_last_ns,
-                    n_samples=frame.n,
-                    payload_sha256=digest,
-                    payload=frame.payload(),
-                    received_at=received_at,
+            stored.update({(d, seq): digest for d, seq, digest in rows if (d, seq) in keys})
+    reports: dict[str, IngestReport] = {}
+    new_rows: list[dict[str, Any]] = []
+    for device_id, frames in frames_by_device.items():
+        report = reports[device_id] = IngestReport(device_id=device_id)
+        for frame in frames:
+            payload = frame.payload()
+            digest = hashlib.sha256(payload).hexdigest()  # Frame.payload_sha256, computed once
+            known = stored.get((device_id, frame.seq))
+            if known == digest:
+                report.duplicate.append(frame.seq)
+                report.outcomes.append("duplicate")
+            elif known is not None:
+                report.outcomes.append("rejected")
+                report.rejected.append(
+                    RejectedChunk(
+                        frame.seq, f"seq {frame.seq} is stored with a different payload (kept)"
+                    )
                 )
-            )
-            stored[frame.seq] = digest
-            report.accepted.append(frame.seq)
-            report.accepted_frames.append(frame)
+            else:
+                new_rows.append(
+                    {
+                        "device_id": device_id,
+                        "seq": frame.seq,
+                        "t_first_ns": frame.t_first_ns,
+                        "t_last_ns": frame.t_last_ns,
+                        "n_samples": frame.n,
+                        "payload_sha256": digest,
+                        "payload": payload,
+                        "received_at": received_at,
+                    }
+                )
+                stored[(device_id, frame.seq)] = digest
+                report.accepted.append(frame.seq)
+                report.accepted_frames.append(frame)
+                report.outcomes.append("accepted")
+    if new_rows:
+        # one executemany of the table's INSERT, not an ORM object per chunk: a third the time
+        session.execute(insert(Chunk.__table__), new_rows)
     session.commit()
-    return report
+    return reports
 
 
 def store_noise(

@@ -70,6 +70,9 @@ REJECTIONS_KEPT = 32
 REJECTIONS_DEVICES = 10_000
 """Devices whose refusals are remembered (keys name any device id: the oldest are forgotten)."""
 
+DEVICES_KEPT = 100_000
+"""Devices the ingestor keeps between batches (checked against the store every batch)."""
+
 REFUSAL_LOG_INTERVAL_S = 10.0
 """At most one log line per refusal code in this interval; the rest are counted."""
 
@@ -193,6 +196,8 @@ class Ingestor:
         self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
         self._logged: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
+        self._devices: dict[str, tuple[tuple, Device]] = {}
+        """Devices by token hash, reused while the store agrees (``devices_for_tokens``)."""
         self.counts: Counter[str] = Counter()
         """Messages by outcome: ``stored``, ``duplicate``, ``conflict`` or the refusal's code."""
 
@@ -200,18 +205,56 @@ class Ingestor:
 
     def handle(self, key: str, payload: bytes, token: str | None) -> IngestOutcome:
         """Ingest one message; never raises for bad input (the outcome says what went wrong)."""
-        outcome = IngestOutcome(key=str(key), kind="?")
-        try:
-            self._ingest(outcome, str(key), payload, token)
-        except ServiceError as exc:
-            outcome.error = exc
-            self._refused(outcome, exc)
-        except ValueError as exc:  # a bug-free path raises ServiceErrors; be safe anyway
-            outcome.error = WireError(str(exc))
-            self._refused(outcome, outcome.error)
-        return outcome
+        return self.handle_many([(key, payload, token)])[0]
 
-    def _ingest(self, outcome: IngestOutcome, key: str, payload: bytes, token: str | None) -> None:
+    def handle_many(self, messages: Sequence[tuple[str, bytes, str | None]]) -> list[IngestOutcome]:
+        """Ingest ``(key, payload, token)`` messages received together; an outcome for each.
+
+        Each message is checked and gets the outcome :meth:`handle` would give it
+        alone, but the tokens are looked up in one query and the chunks of all
+        messages are committed in one transaction
+        (:func:`~service.store.repository.store_chunks_of_devices`): one commit
+        (one fsync) per batch instead of per chunk. Counts, refusal memory and
+        the listeners hear of a chunk only after that commit.
+        """
+        outcomes = [IngestOutcome(key=str(key), kind="?") for key, _, _ in messages]
+        chunks: list[tuple[IngestOutcome, Device, Frame]] = []
+        fresh: dict[str, tuple[Device, list[Frame]]] = {}
+        with session_scope(self.sessions) as session:
+            if len(self._devices) > DEVICES_KEPT:  # bounded: start afresh
+                self._devices.clear()
+            devices = repository.devices_for_tokens(
+                session, {t for _, _, t in messages if t}, self._devices
+            )
+            for outcome, (key, payload, token) in zip(outcomes, messages, strict=True):
+                try:
+                    device, frame = self._check(outcome, str(key), payload, token, devices)
+                    if frame.kind is FrameKind.CHUNK:
+                        chunks.append((outcome, device, frame))
+                        continue
+                    repository.store_noise(session, device.device_id, frame)
+                    fresh.setdefault(device.device_id, (device, []))[1].append(frame)
+                    self._count("stored")
+                except ServiceError as exc:
+                    self._fail(outcome, exc)
+                except ValueError as exc:  # a bug-free path raises ServiceErrors; be safe anyway
+                    self._fail(outcome, WireError(str(exc)))
+            if chunks:
+                self._store(session, chunks, fresh)
+        if self.notify is not None:
+            for device, frames in fresh.values():
+                self.notify(device, frames)
+        return outcomes
+
+    def _check(
+        self,
+        outcome: IngestOutcome,
+        key: str,
+        payload: bytes,
+        token: str | None,
+        devices: dict[str, Device],
+    ) -> tuple[Device, Frame]:
+        """Every check of one message, in order: size, key, token, frame, stamps."""
         limit = self.settings.max_request_bytes
         if len(payload) > limit:
             raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {limit} bytes")
@@ -226,55 +269,75 @@ class Ingestor:
             if kind is FrameKind.CHUNK
             else self.settings.max_noise_samples
         )
-        with session_scope(self.sessions) as session:
-            device = self._authorise(session, where, token)
-            frame = wire.decode_frame(payload, max_samples=max_samples)
-            outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
-            if frame.kind is not kind:
-                raise WireError(
-                    f"a {frame.kind.name.lower()} frame was published on a {where.what} key",
-                    code="bad_kind",
-                )
-            if frame.device_id != device.device_id:
-                raise Forbidden(
-                    f"frame names device {frame.device_id!r}; the key and token are for "
-                    f"{device.device_id!r}",
-                    code="device_mismatch",
-                )
-            wire.check_stamp_range(
-                [frame],
-                now_ns=self.now_ns(),
-                max_future_skew_s=self.settings.max_future_skew_s,
-                max_past_age_s=self.settings.max_past_age_s,
+        device = self._authorise(where, token, devices.get(token) if token else None)
+        frame = wire.decode_frame(payload, max_samples=max_samples)
+        outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
+        if frame.kind is not kind:
+            raise WireError(
+                f"a {frame.kind.name.lower()} frame was published on a {where.what} key",
+                code="bad_kind",
             )
-            if kind is FrameKind.CHUNK:
-                report = repository.store_chunks(session, device.device_id, [frame])
-                outcome.accepted = report.accepted
-                outcome.duplicate = report.duplicate
-                outcome.conflicting = [r.seq for r in report.rejected]
-                fresh = report.accepted_frames
-                for rejected in report.rejected:
-                    self._remember(
-                        device.device_id, where.what, "conflict", rejected.reason, rejected.seq
-                    )
-            else:
-                repository.store_noise(session, device.device_id, frame)
-                fresh = [frame]
-        with self._lock:
-            if outcome.accepted or kind is FrameKind.NOISE:
-                self.counts["stored"] += 1
-            elif outcome.duplicate:
-                self.counts["duplicate"] += 1
-            else:
-                self.counts["conflict"] += 1
-        if fresh and self.notify is not None:
-            self.notify(device, fresh)
+        if frame.device_id != device.device_id:
+            raise Forbidden(
+                f"frame names device {frame.device_id!r}; the key and token are for "
+                f"{device.device_id!r}",
+                code="device_mismatch",
+            )
+        wire.check_stamp_range(
+            [frame],
+            now_ns=self.now_ns(),
+            max_future_skew_s=self.settings.max_future_skew_s,
+            max_past_age_s=self.settings.max_past_age_s,
+        )
+        return device, frame
 
-    def _authorise(self, session: Session, where: DataKey, token: str | None) -> Device:
-        """The token's device, which must be the key's device, building and floor."""
+    def _store(
+        self,
+        session: Session,
+        chunks: list[tuple[IngestOutcome, Device, Frame]],
+        fresh: dict[str, tuple[Device, list[Frame]]],
+    ) -> None:
+        """Commit the checked chunks of a batch together and fill in their outcomes."""
+        by_device: dict[str, list[Frame]] = {}
+        for _, device, frame in chunks:
+            by_device.setdefault(device.device_id, []).append(frame)
+        try:
+            reports = repository.store_chunks_of_devices(session, by_device)
+        except ServiceError as exc:  # stored concurrently past the retries: nothing committed
+            for outcome, _, _ in chunks:
+                self._fail(outcome, exc)
+            return
+        # a report lists its frames' outcomes in the order they were given
+        position = dict.fromkeys(by_device, 0)
+        for outcome, device, frame in chunks:
+            report = reports[device.device_id]
+            what = report.outcomes[position[device.device_id]]
+            position[device.device_id] += 1
+            if what == "accepted":
+                outcome.accepted = [frame.seq]
+                fresh.setdefault(device.device_id, (device, []))[1].append(frame)
+                self._count("stored")
+            elif what == "duplicate":
+                outcome.duplicate = [frame.seq]
+                self._count("duplicate")
+            else:
+                outcome.conflicting = [frame.seq]
+                self._count("conflict")
+                reason = f"seq {frame.seq} is stored with a different payload (kept)"
+                self._remember(device.device_id, outcome.kind, "conflict", reason, frame.seq)
+
+    def _count(self, what: str) -> None:
+        with self._lock:
+            self.counts[what] += 1
+
+    def _fail(self, outcome: IngestOutcome, exc: ServiceError) -> None:
+        outcome.error = exc
+        self._refused(outcome, exc)
+
+    def _authorise(self, where: DataKey, token: str | None, device: Device | None) -> Device:
+        """The token's device (``device``, looked up by the caller), which must be the key's."""
         if not token:
             raise Unauthorized("the attachment must carry the device token", code="missing_token")
-        device = repository.device_for_token(session, token)
         if device is None:
             raise Unauthorized("the device token is unknown or was rotated", code="invalid_token")
         registered = (device.building_id, device.floor, device.device_id)
@@ -321,7 +384,9 @@ class Ingestor:
         """The ``status`` answer of a device; raises :class:`ServiceError` for a bad token/key."""
         where = parse_key(key)
         with session_scope(self.sessions) as session:
-            device = self._authorise(session, where, token)
+            device = self._authorise(
+                where, token, repository.device_for_token(session, token) if token else None
+            )
             seqs = repository.stored_seqs(session, device.device_id)
             noise = repository.latest_noise_profile(session, device.device_id) is not None
         with self._lock:

@@ -11,9 +11,13 @@ endpoints and declares
 
 - two subscribers, ``quaketag/v1/*/*/*/chunk`` and ``.../noise``, each with a
   bounded FIFO channel (:data:`CHANNEL_CAPACITY` samples) drained by its own
-  thread into :meth:`Ingestor.handle`. A full channel blocks zenoh's receive
-  path, so a publisher using ``CongestionControl.BLOCK`` slows down instead of
-  losing data: back-pressure from the database to the phone;
+  thread into :meth:`Ingestor.handle_many`: every sample waiting in the channel
+  is taken at once and their chunks committed in one transaction (one fsync
+  for up to :data:`CHANNEL_CAPACITY` chunks, so the store keeps up with many
+  phones), each acknowledged through ``status`` only after that commit. A
+  full channel blocks zenoh's receive path, so a publisher using
+  ``CongestionControl.BLOCK`` slows down instead of losing data:
+  back-pressure from the database to the phone;
 - a queryable ``quaketag/v1/*/*/*/status``: the query's attachment is the
   device token; the reply is the JSON of :meth:`Ingestor.status`, or a
   reply error with ``{"code", "detail"}`` for a bad key or token.
@@ -57,8 +61,9 @@ from service.wire import Frame
 
 log = logging.getLogger(__name__)
 
-CHANNEL_CAPACITY = 256
-"""Samples a subscriber's FIFO channel holds before zenoh's receive path blocks."""
+CHANNEL_CAPACITY = 1024
+"""Samples a subscriber's FIFO channel holds before zenoh's receive path blocks; also the
+most messages one transaction stores."""
 
 MATCH_TIMEOUT_S = 10.0
 """How long a sender waits for the service's subscriber before its first put."""
@@ -132,12 +137,23 @@ class ZenohTransport:
     def _drain(self, subscriber) -> None:
         # iteration ends when the subscriber is undeclared or the session closes
         for sample in subscriber:
+            batch = [sample]
+            # what else is already waiting goes into the same transaction (one commit)
+            while len(batch) < self.capacity:
+                try:
+                    more = subscriber.try_recv()
+                except Exception:  # undeclared meanwhile: store what is in hand
+                    more = None
+                if more is None:
+                    break
+                batch.append(more)
+            messages = [(str(s.key_expr), s.payload.to_bytes(), _text(s.attachment)) for s in batch]
             try:
-                self.ingestor.handle(
-                    str(sample.key_expr), sample.payload.to_bytes(), _text(sample.attachment)
-                )
+                self.ingestor.handle_many(messages)
             except Exception:  # a bug must not stop the subscriber
-                log.exception("zenoh: ingest of %s failed", sample.key_expr)
+                log.exception(
+                    "zenoh: ingest of %d message(s) (%s, ...) failed", len(batch), messages[0][0]
+                )
 
     def _on_query(self, query) -> None:
         key = str(query.key_expr)

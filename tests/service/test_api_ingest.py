@@ -385,13 +385,13 @@ def test_a_concurrent_insert_of_the_same_seq_is_resolved(sessions, tokens):
     other = sessions()
     raced = []
 
-    def race(session, _context, _instances):
-        if not raced:
+    def race(state):
+        if state.is_insert and not raced:
             raced.append(True)
             repository.store_chunks(other, A, [frame, make_frame(A, 5, seed=99)])
 
     with sessions() as session:
-        event.listen(session, "before_flush", race)
+        event.listen(session, "do_orm_execute", race)
         report = repository.store_chunks(session, A, [frame, forged])
     other.close()
     assert raced

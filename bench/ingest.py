@@ -1,0 +1,754 @@
+"""Bench of the ingest path: N phones' 1-s chunks into a running ``quaketag serve``, at full speed.
+
+For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
+
+1. start ``quaketag serve`` as a subprocess (``python -m service.cli serve``) on free ports,
+   SQLite in a temporary folder by default or ``--database-url`` (PostgreSQL in a fresh
+   schema the bench creates and drops). The per-device HTTP rate limit is turned off for
+   the run (``QUAKETAG_INGEST_RATE_CHUNKS_PER_S=0``), and so is the registration limit
+   (``QUAKETAG_ENROLL_RATE_PER_MIN=0``): the bench asks how fast the service stores, not
+   how fast one phone may send;
+2. register buildings of ``--phones-per-building`` phones (10 floors) and the N devices
+   through the admin REST API;
+3. build every phone's T chunks of 200 samples (1 s at 200 Hz, quiet noise around gravity,
+   stamps in the last T seconds) with :class:`service.wire.Frame`, then send them phone
+   group by phone group (``--rss-group`` phones, second by second inside a group) with the
+   project's senders: :class:`service.transport.zenoh_transport.ZenohSender` (one
+   publisher per key, ``CongestionControl.BLOCK`` + ``Reliability.RELIABLE``) or
+   :class:`service.transport.http.HttpSender` (binary frames, one request per phone holding
+   its T chunks, ``--http-clients`` senders in parallel; an answer comes after commit);
+4. count every ``(device_id, seq)`` in the store with SQLAlchemy. Over zenoh (fire and
+   forget) the store is polled every 10 ms until it holds every chunk sent (or nothing
+   new arrives for 15 s): the last chunk is committed when the poll first sees the full
+   count. ``chunks_per_s`` = stored chunks / (first send -> last chunk committed);
+5. the same payloads through a bare baseline in the same run: a zenoh subscriber in its own
+   process that only counts samples (same sender code, same keys), or a FastAPI endpoint
+   on uvicorn that reads the body and answers ``{}`` (same sender code, same bodies);
+   ``ratio`` = service / baseline;
+6. the serve process's ``VmRSS`` (``/proc/<pid>/status``) after registration (0 phones have
+   sent) and each time another group of phones has sent, and its ``VmHWM`` (peak) at the
+   end: memory per 1,000 phones buffered by the workers.
+
+The last line printed is
+``ingest transport=<t> phones=<N> chunks=<sent> stored=<stored> lost=<sent-stored>
+chunks_per_s=<x> raw_chunks_per_s=<y> ratio=<x/y>``. Each run is merged into
+bench/results/ingest.json under its label, and bench/results/ingest.md is rewritten from it.
+
+Run: ``.venv/bin/python -m bench.ingest --phones 1000 --seconds 10 --transport zenoh``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import shlex
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import numpy as np
+
+from bench.assess import machine
+from bench.paths import REPO, RESULTS_DIR
+
+FS_HZ = 200.0
+CHUNK_S = 1.0
+FLOORS = 10
+STEP_NS = round(1e9 / FS_HZ)
+SAMPLES_PER_CHUNK = round(FS_HZ * CHUNK_S)
+POLL_S = 0.01
+"""Interval of the store poll that finds the last commit over zenoh, s."""
+STALL_S = 15.0
+"""Stop waiting for more stored chunks after this long without progress, s."""
+STARTUP_S = 120.0
+PYTHON = sys.executable
+RATE_LIMITS_OFF = {"QUAKETAG_INGEST_RATE_CHUNKS_PER_S": "0", "QUAKETAG_ENROLL_RATE_PER_MIN": "0"}
+"""The serve's per-device ingest and per-admin/IP registration rate limits, off for the run."""
+LAST_LINE = (
+    "ingest transport={transport} phones={phones} chunks={sent} stored={stored} "
+    "lost={lost} chunks_per_s={rate:.1f} raw_chunks_per_s={raw:.1f} ratio={ratio:.3f}"
+)
+
+
+def last_line(
+    transport: str, phones: int, sent: int, stored: int, rate: float, raw_rate: float
+) -> str:
+    """The bench's last line (module docstring); ``ratio`` is 0 when the baseline is 0."""
+    ratio = rate / raw_rate if raw_rate > 0 else 0.0
+    return LAST_LINE.format(
+        transport=transport,
+        phones=phones,
+        sent=sent,
+        stored=stored,
+        lost=sent - stored,
+        rate=rate,
+        raw=raw_rate,
+        ratio=ratio,
+    )
+
+
+# ----------------------------------------------------------------------------- phones
+
+
+@dataclass(frozen=True)
+class Phone:
+    device_id: str
+    building_id: str
+    floor: int
+
+
+def phones_of(n_phones: int, per_building: int) -> list[Phone]:
+    """``n_phones`` phones, ``per_building`` to a building, spread over its floors."""
+    if n_phones < 1 or per_building < 1:
+        raise ValueError(f"--phones ({n_phones}) and --phones-per-building must be >= 1")
+    out = []
+    for i in range(n_phones):
+        b, k = divmod(i, per_building)
+        out.append(Phone(f"bi{b:04d}-p{k:03d}", f"bi{b:04d}", k % FLOORS))
+    return out
+
+
+def chunks_of(phone_index: int, device_id: str, seconds: int, t0_ns: int):
+    """One phone's ``seconds`` chunks of 1 s at 200 Hz (noise of 0.02 m/s^2 around gravity)."""
+    from pipeline.units import STANDARD_GRAVITY_M_S2
+    from service.wire import Frame, FrameKind
+
+    rng = np.random.default_rng(phone_index)
+    acc = rng.normal(0.0, 0.02, size=(seconds * SAMPLES_PER_CHUNK, 3))
+    acc[:, 2] += STANDARD_GRAVITY_M_S2
+    stamps = t0_ns + STEP_NS * np.arange(seconds * SAMPLES_PER_CHUNK, dtype=np.int64)
+    return [
+        Frame(
+            FrameKind.CHUNK,
+            device_id,
+            s,
+            stamps[s * SAMPLES_PER_CHUNK : (s + 1) * SAMPLES_PER_CHUNK],
+            acc[s * SAMPLES_PER_CHUNK : (s + 1) * SAMPLES_PER_CHUNK],
+        )
+        for s in range(seconds)
+    ]
+
+
+def building_doc(building_id: str) -> dict:
+    return {
+        "building_id": building_id,
+        "name": f"ingest bench {building_id}",
+        "story_heights_m": [3.5] * FLOORS,
+        "structure_type": "steel-moment-frame",
+        "location": {"lat": 34.05, "lon": -118.25},
+    }
+
+
+def device_doc(phone: Phone) -> dict:
+    return {
+        "device_id": phone.device_id,
+        "building_id": phone.building_id,
+        "floor": phone.floor,
+        "model": "galaxy-s7",
+        "nominal_rate_hz": FS_HZ,
+        "surface": "shell",
+    }
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_kib(pid: int) -> dict[str, int]:
+    """``VmRSS`` and ``VmHWM`` (peak) of a process, KiB (``/proc/<pid>/status``)."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+@contextmanager
+def serve(
+    database_url: str | None, data_dir: Path, env: dict[str, str], command: str = "serve"
+) -> Iterator[dict]:
+    """A running ``quaketag serve`` (or ``api``): yields ``{pid, api, zenoh, command, log}``."""
+    port, zport = free_port(), free_port()
+    cmd = [
+        PYTHON,
+        "-m",
+        "service.cli",
+        command,
+        "--port",
+        str(port),
+        "--zenoh-listen",
+        f"tcp/127.0.0.1:{zport}",
+        "--data-dir",
+        str(data_dir),
+    ]
+    if database_url:
+        cmd += ["--database-url", database_url]
+    log_path = data_dir / "serve.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while "REST on" not in log_path.read_text():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"quaketag serve did not start:\n{log_path.read_text()}")
+            time.sleep(0.1)
+        yield {
+            "pid": proc.pid,
+            "api": f"http://127.0.0.1:{port}",
+            "zenoh": f"tcp/127.0.0.1:{zport}",
+            "command": shlex.join(["python", *cmd[1:]]),
+            "log": log_path,
+        }
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+RAW_ZENOH = r"""
+import sys, threading, time, zenoh
+from service.transport.zenoh_transport import zenoh_config
+from service.transport.base import CHUNK_SUBSCRIPTION
+endpoint, expected, timeout_s = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+session = zenoh.open(zenoh_config(listen=[endpoint], connect=[]))
+state = {"n": 0, "t_last": 0.0}
+done = threading.Event()
+def on_sample(sample):
+    sample.payload.to_bytes()
+    state["n"] += 1
+    state["t_last"] = time.time()
+    if state["n"] >= expected:
+        done.set()
+sub = session.declare_subscriber(CHUNK_SUBSCRIPTION, on_sample)
+print("ready", flush=True)
+done.wait(timeout_s)
+print(f"done {state['n']} {state['t_last']!r}", flush=True)
+session.close()
+"""
+
+RAW_HTTP = r"""
+import sys, uvicorn
+from fastapi import FastAPI, Request
+app = FastAPI()
+@app.post("/v1/ingest/chunks")
+async def chunks(request: Request) -> dict:
+    await request.body()
+    return {}
+@app.get("/healthz")
+def healthz() -> dict:
+    return {"status": "ok"}
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", access_log=False)
+"""
+
+
+# ----------------------------------------------------------------------------- sending
+
+
+@dataclass
+class SendResult:
+    t_start: float
+    t_sent: float
+    t_end: float = 0.0
+    rss_steps: list[dict] = field(default_factory=list)
+
+
+def register(api: str, admin_key: str, phones: Sequence[Phone], threads: int = 4) -> dict:
+    """Buildings and devices through the admin REST API; ``{device_id: token}``."""
+    import httpx
+
+    headers = {"X-Admin-Key": admin_key}
+    with httpx.Client(base_url=api, timeout=60.0) as client:
+        for building_id in sorted({p.building_id for p in phones}):
+            r = client.post("/v1/buildings", json=building_doc(building_id), headers=headers)
+            if r.status_code not in (200, 201):
+                raise RuntimeError(f"POST /v1/buildings {building_id}: {r.status_code} {r.text}")
+    tokens: dict[str, str] = {}
+
+    def work(part: Sequence[Phone]) -> None:
+        with httpx.Client(base_url=api, timeout=60.0) as client:
+            for phone in part:
+                r = client.post("/v1/devices", json=device_doc(phone), headers=headers)
+                if r.status_code != 201:
+                    raise RuntimeError(f"POST /v1/devices {phone.device_id}: {r.text}")
+                tokens[phone.device_id] = r.json()["token"]
+
+    run_parallel(work, [phones[i::threads] for i in range(threads)])
+    return tokens
+
+
+def run_parallel(work, parts: Sequence) -> None:
+    """``work(part)`` for every part in its own thread; the first error is raised."""
+    errors: list[BaseException] = []
+
+    def guarded(part) -> None:
+        try:
+            work(part)
+        except BaseException as exc:  # reported in the calling thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=guarded, args=(p,)) for p in parts if len(p)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
+def groups_of(devices: Sequence, size: int) -> list[Sequence]:
+    return [devices[i : i + size] for i in range(0, len(devices), size)]
+
+
+def send_zenoh(sender, devices, frames: dict, group: int, pid: int | None) -> SendResult:
+    """Every chunk through one ``ZenohSender``, group by group, second by second.
+
+    The caller closes the sender only once everything is stored: closing a zenoh session
+    drops what its transmission queue still holds (a put with ``BLOCK`` returns once
+    queued, not once delivered).
+    """
+    seconds = len(next(iter(frames.values())))
+    result = SendResult(time.time(), 0.0)
+    sent = 0
+    for part in groups_of(devices, group):
+        for s in range(seconds):
+            for device in part:
+                sender.send_chunks(device, [frames[device.device_id][s]])
+        sent += len(part)
+        if pid is not None:
+            result.rss_steps.append({"phones_sent": sent, **rss_kib(pid)})
+    result.t_sent = time.time()
+    return result
+
+
+def send_http(api: str, devices, frames: dict, group: int, clients: int, pid: int | None):
+    """Each phone's chunks in one request (``HttpSender``), ``clients`` senders in parallel.
+
+    The answer of each request comes after commit, so the last answer is the last commit.
+    Returns the result and the set of stored ``(device_id, seq)`` the answers reported.
+    """
+    from service.transport.http import HttpSender
+
+    acknowledged: set[tuple[str, int]] = set()
+    lock = threading.Lock()
+
+    def work(part) -> None:
+        sender = HttpSender(api, batch=100)
+        try:
+            for device in part:
+                chunks = frames[device.device_id]
+                sender.send_chunks(device, chunks)
+                missing = sender.confirm(device, {f.seq for f in chunks})
+                with lock:
+                    acknowledged.update(
+                        (device.device_id, f.seq) for f in chunks if f.seq not in missing
+                    )
+        finally:
+            sender.close()
+
+    result = SendResult(time.time(), 0.0)
+    sent = 0
+    for part in groups_of(devices, group):
+        run_parallel(work, [part[i::clients] for i in range(clients)])
+        sent += len(part)
+        if pid is not None:
+            result.rss_steps.append({"phones_sent": sent, **rss_kib(pid)})
+    result.t_sent = result.t_end = time.time()
+    return result, acknowledged
+
+
+# ----------------------------------------------------------------------------- the store
+
+
+def stored_keys(engine) -> set[tuple[str, int]]:
+    from sqlalchemy import select
+
+    from service.store.models import Chunk
+
+    with engine.connect() as conn:
+        return {(d, int(s)) for d, s in conn.execute(select(Chunk.device_id, Chunk.seq))}
+
+
+def wait_committed(engine, expected: int) -> float:
+    """Poll the chunk count until ``expected`` (or a stall); the time the final count was seen."""
+    from sqlalchemy import func, select
+
+    from service.store.models import Chunk
+
+    last_n, last_change = -1, time.time()
+    with engine.connect() as conn:
+        while True:
+            n = conn.execute(select(func.count()).select_from(Chunk)).scalar_one()
+            conn.rollback()  # a fresh snapshot for the next poll
+            now = time.time()
+            if n != last_n:
+                last_n, last_change = n, now
+            if n >= expected or now - last_change > STALL_S:
+                return last_change
+            time.sleep(POLL_S)
+
+
+@contextmanager
+def postgres_schema(url: str) -> Iterator[str]:
+    """A fresh schema on the PostgreSQL ``url``; yields the URL that selects it; dropped after."""
+    from sqlalchemy import create_engine, text
+
+    schema = f"bench_ingest_{os.getpid()}_{secrets.token_hex(3)}"
+    admin = create_engine(url)
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    sep = "&" if "?" in url else "?"
+    try:
+        yield f"{url}{sep}options=-csearch_path%3D{schema}"
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def raw_zenoh(devices, frames: dict, group: int) -> float:
+    """Chunks/s of a bare zenoh subscriber that only counts (same sender, keys and payloads)."""
+    from service.transport.zenoh_transport import ZenohSender
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    expected = sum(len(v) for v in frames.values())
+    proc = subprocess.Popen(
+        [PYTHON, "-c", RAW_ZENOH, endpoint, str(expected), "120"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        if proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("the bare zenoh subscriber did not start")
+        sender = ZenohSender([endpoint])
+        try:
+            result = send_zenoh(sender, devices, frames, group, None)
+            _, n, t_last = proc.stdout.readline().split()
+        finally:
+            sender.close()
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return int(n) / (float(t_last) - result.t_start)
+
+
+def raw_http(devices, frames: dict, group: int, clients: int) -> float:
+    """Chunks/s of a FastAPI endpoint on uvicorn that reads the body and answers ``{}``."""
+    import httpx
+
+    port = free_port()
+    proc = subprocess.Popen([PYTHON, "-c", RAW_HTTP, str(port)], cwd=REPO)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("the bare FastAPI endpoint did not start")
+            time.sleep(0.1)
+        result, _ = send_http(f"http://127.0.0.1:{port}", devices, frames, group, clients, None)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    return sum(len(v) for v in frames.values()) / (result.t_end - result.t_start)
+
+
+# ----------------------------------------------------------------------------- one run
+
+
+def run(args: argparse.Namespace) -> dict:
+    from service.store.db import make_engine
+    from service.transport import DeviceRef
+    from service.transport.zenoh_transport import ZenohSender
+
+    mach = describe_machine()  # the load average before this run adds its own
+    phones = phones_of(args.phones, args.phones_per_building)
+    admin_key = secrets.token_urlsafe(16)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("QUAKETAG_", "ZENOH_"))}
+    env |= {"QUAKETAG_ADMIN_KEY": admin_key, **RATE_LIMITS_OFF}
+    t0_ns = time.time_ns() - (args.seconds + 5) * 1_000_000_000
+    t_build = time.perf_counter()
+    frames = {
+        p.device_id: chunks_of(i, p.device_id, args.seconds, t0_ns) for i, p in enumerate(phones)
+    }
+    build_s = time.perf_counter() - t_build
+    sent = args.phones * args.seconds
+    with tempfile.TemporaryDirectory(prefix="bench-ingest-") as tmp, _database(args, tmp) as url:
+        with serve(url, Path(tmp), env, args.serve) as svc:
+            t_reg = time.perf_counter()
+            tokens = register(svc["api"], admin_key, phones)
+            register_s = time.perf_counter() - t_reg
+            devices = [
+                DeviceRef(p.device_id, p.building_id, p.floor, tokens[p.device_id]) for p in phones
+            ]
+            rss_before = rss_kib(svc["pid"])
+            print(
+                f"serve pid {svc['pid']}: {len(devices)} devices registered in {register_s:.1f} s; "
+                f"sending {sent} chunks over {args.transport}",
+                flush=True,
+            )
+            engine = make_engine(url)
+            try:
+                if args.transport == "zenoh":
+                    sender = ZenohSender([svc["zenoh"]])
+                    try:
+                        result = send_zenoh(sender, devices, frames, args.rss_group, svc["pid"])
+                        result.t_end = wait_committed(engine, sent)
+                    finally:
+                        sender.close()
+                    acknowledged = None
+                else:
+                    result, acknowledged = send_http(
+                        svc["api"], devices, frames, args.rss_group, args.http_clients, svc["pid"]
+                    )
+                rss_after = rss_kib(svc["pid"])
+                keys = stored_keys(engine)
+            finally:
+                engine.dispose()
+            serve_log = svc["log"].read_text()
+            command = svc["command"]
+    expected = {(d, s) for d in frames for s in range(args.seconds)}
+    stored = len(keys & expected)
+    if acknowledged is not None and not acknowledged <= keys:
+        raise RuntimeError(f"{len(acknowledged - keys)} acknowledged chunk(s) are not stored")
+    elapsed = result.t_end - result.t_start
+    rate = stored / elapsed
+    print(f"service: {stored}/{sent} stored in {elapsed:.2f} s = {rate:.0f} chunks/s", flush=True)
+    if args.transport == "zenoh":
+        raw = raw_zenoh(devices, frames, args.rss_group)
+    else:
+        raw = raw_http(devices, frames, args.rss_group, args.http_clients)
+    print(f"baseline: {raw:.0f} chunks/s", flush=True)
+    steps = [{"phones_sent": 0, **rss_before}, *result.rss_steps]
+    per_1000 = (
+        (steps[-1]["VmRSS"] - steps[0]["VmRSS"]) / 1024 / (args.phones / 1000)
+        if args.phones
+        else 0.0
+    )
+    return {
+        "label": label(args),
+        "transport": args.transport,
+        "serve": args.serve,
+        "database": "postgresql" if args.database_url else "sqlite",
+        "phones": args.phones,
+        "seconds": args.seconds,
+        "phones_per_building": args.phones_per_building,
+        "http_clients": args.http_clients if args.transport == "http" else None,
+        "sent": sent,
+        "stored": stored,
+        "lost": sent - stored,
+        "elapsed_s": round(elapsed, 3),
+        "send_s": round(result.t_sent - result.t_start, 3),
+        "chunks_per_s": round(rate, 1),
+        "raw_chunks_per_s": round(raw, 1),
+        "ratio": round(rate / raw, 3) if raw else 0.0,
+        "register_s": round(register_s, 2),
+        "build_frames_s": round(build_s, 2),
+        "rss_kib_steps": steps,
+        "rss_kib_end": rss_after,
+        "rss_mib_per_1000_phones": round(per_1000, 1),
+        "serve_warnings": [ln for ln in serve_log.splitlines() if " WARNING " in ln][:10],
+        "serve_command": command,
+        "serve_env": " ".join(f"{k}={v}" for k, v in RATE_LIMITS_OFF.items())
+        + " (rate limits off), QUAKETAG_ADMIN_KEY=<random>",
+        "bench_command": shlex.join(["python", "-m", "bench.ingest", *sys.argv[1:]]),
+        "machine": mach,
+        "last_line": last_line(args.transport, args.phones, sent, stored, rate, raw),
+    }
+
+
+@contextmanager
+def _database(args: argparse.Namespace, tmp: str) -> Iterator[str]:
+    if not args.database_url:
+        yield f"sqlite:///{tmp}/quaketag.db"
+    elif args.database_url.startswith("postgresql"):
+        with postgres_schema(args.database_url) as url:
+            yield url
+    else:
+        yield args.database_url
+
+
+def label(args: argparse.Namespace) -> str:
+    db = "postgresql" if args.database_url else "sqlite"
+    tail = "" if args.serve == "serve" else f"-{args.serve}"
+    return f"{args.transport}-{db}-{args.phones}x{args.seconds}{tail}"
+
+
+def describe_machine() -> dict:
+    """:func:`bench.assess.machine` plus the versions of the ingest stack."""
+    out = machine()
+    for pkg in ("eclipse-zenoh", "fastapi", "uvicorn", "sqlalchemy", "httpx", "psycopg"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:  # an optional package (psycopg) is reported as missing
+            out[pkg] = "not installed"
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def markdown(runs: dict[str, dict]) -> str:
+    lines = [
+        "# Ingest throughput: phones' 1-s chunks into `quaketag serve`",
+        "",
+        "Command: `.venv/bin/python -m bench.ingest --phones N --seconds T --transport "
+        "zenoh|http [--database-url URL]` (module docstring of `bench/ingest.py`). Each "
+        "phone sends T chunks of 200 samples (1 s at 200 Hz); every `(device_id, seq)` is "
+        "counted in the store afterwards. *chunks/s* = stored / (first send -> last commit); "
+        "*raw* = the same sender and payloads into a bare zenoh subscriber (zenoh) or a "
+        "do-nothing FastAPI endpoint on uvicorn (http), in the same run. The serve runs with "
+        "`QUAKETAG_INGEST_RATE_CHUNKS_PER_S=0` and `QUAKETAG_ENROLL_RATE_PER_MIN=0` (the "
+        "per-device ingest and the registration rate limits off). RSS is the "
+        "serve process's VmRSS after registration and when the last phone has sent; "
+        "the per-1,000-phones figure is that growth over N/1000 (each phone has T s "
+        "buffered by the workers; VmRSS also holds what the allocator keeps).",
+        "",
+        "| run | phones x s | sent | stored | lost | chunks/s | raw chunks/s | ratio | "
+        "issue target | RSS MiB start -> end (peak) | RSS MiB / 1000 phones |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in sorted(runs):
+        r = runs[key]
+        start = r["rss_kib_steps"][0]["VmRSS"] / 1024
+        end = r["rss_kib_end"]["VmRSS"] / 1024
+        peak = r["rss_kib_end"]["VmHWM"] / 1024
+        lines.append(
+            f"| {key} | {r['phones']} x {r['seconds']} | "
+            f"{r['sent']} | {r['stored']} | {r['lost']} | **{r['chunks_per_s']:.0f}** | "
+            f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f} | {verdict(r)} | "
+            f"{start:.0f} -> {end:.0f} ({peak:.0f}) | {r['rss_mib_per_1000_phones']:.1f} |"
+        )
+    pairs = [(key, key[: -len("-api")]) for key in sorted(runs) if key.endswith("-api")]
+    pairs = [(api, full) for api, full in pairs if full in runs]
+    if pairs:
+        lines += [
+            "",
+            "The same load on `quaketag api` (ingest and store only, no workers) shows what the "
+            "per-building workers (detection on every stored chunk, in the same process and "
+            "GIL) cost:",
+            "",
+        ]
+        for api, full in pairs:
+            a, f = runs[api]["chunks_per_s"], runs[full]["chunks_per_s"]
+            lines.append(
+                f"- {full}: {f:.0f} chunks/s with the workers, {a:.0f} without "
+                f"(serve / api = {f / a:.2f})"
+            )
+    lines += [
+        "",
+        "Where the time goes (cProfile of `Ingestor.handle_many` in-process, and the "
+        "serve/api pairs above): per chunk, the frame decode and checks, the SHA-256 and the "
+        "row, the executemany and the commit's fsync (one per zenoh batch of up to 1,024 "
+        "chunks, one per HTTP request), then the workers' detection on every stored chunk in "
+        "the same process. The bench's sender shares the 2 cores with the serve, and the "
+        "1-min load average (below) says how many other processes did too.",
+        "",
+        "RSS of the serve process (VmRSS MiB) as phone groups finish sending:",
+        "",
+    ]
+    for key in sorted(runs):
+        steps = ", ".join(
+            f"{s['phones_sent']}: {s['VmRSS'] / 1024:.0f}" for s in runs[key]["rss_kib_steps"]
+        )
+        lines.append(f"- {key}: {steps}")
+    lines += ["", "Machines and commands, per run:", ""]
+    for key in sorted(runs):
+        m = runs[key]["machine"]
+        lines.append(
+            f"- {key}: `{runs[key]['bench_command']}`; {m['nproc']} CPUs ({m['cpu']}), Python "
+            f"{m['python']}, zenoh {m['eclipse-zenoh']}, FastAPI {m['fastapi']}, uvicorn "
+            f"{m['uvicorn']}, SQLAlchemy {m['sqlalchemy']}, psycopg {m['psycopg']}; 1-min "
+            f"load average {m['loadavg_1min']} at the start"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+TARGETS = {"zenoh": (10_000.0, 0.25), "http": (5_000.0, None)}
+"""Issue 7's targets on the 2-core machine: (chunks/s stored, ratio to raw), with lost=0."""
+
+
+def verdict(run_doc: dict) -> str:
+    """``met`` or ``missed`` and what the issue asks of this transport."""
+    rate, ratio = TARGETS[run_doc["transport"]]
+    ok = run_doc["lost"] == 0 and run_doc["chunks_per_s"] >= rate
+    ok = ok and (ratio is None or run_doc["ratio"] >= ratio)
+    want = f">= {rate:,.0f}/s" + ("" if ratio is None else f", ratio >= {ratio}") + ", lost 0"
+    return f"{'met' if ok else 'missed'} ({want})"
+
+
+def save(run_doc: dict, out_dir: Path) -> None:
+    """Merge one run into ``ingest.json`` (by label) and rewrite ``ingest.md``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "ingest.json"
+    runs = json.loads(path.read_text()) if path.is_file() else {}
+    runs[run_doc["label"]] = run_doc
+    path.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
+    (out_dir / "ingest.md").write_text(markdown(runs), encoding="utf-8")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--phones", type=int, required=True)
+    ap.add_argument("--seconds", type=int, required=True, help="chunks per phone (1 s each)")
+    ap.add_argument("--transport", choices=("zenoh", "http"), required=True)
+    ap.add_argument("--database-url", help="SQLAlchemy URL (default: SQLite in a temp folder)")
+    ap.add_argument("--phones-per-building", type=int, default=50)
+    ap.add_argument("--rss-group", type=int, default=1000, help="phones per RSS reading")
+    ap.add_argument("--http-clients", type=int, default=4, help="parallel HTTP senders")
+    ap.add_argument(
+        "--serve",
+        choices=("serve", "api"),
+        default="serve",
+        help="serve: workers included (default); api: ingest and store only, no workers",
+    )
+    ap.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
+    ap.add_argument("--no-save", action="store_true", help="print only; write no results")
+    args = ap.parse_args(argv)
+    if args.seconds < 1 or args.seconds > 100:
+        ap.error(f"--seconds must be 1..100 (one HTTP request per phone), got {args.seconds}")
+    if args.phones < 1 or args.rss_group < 1 or args.http_clients < 1:
+        ap.error("--phones, --rss-group and --http-clients must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    doc = run(args)
+    if not args.no_save:
+        save(doc, args.out_dir)
+    print(json.dumps({k: doc[k] for k in ("rss_kib_steps", "rss_kib_end")}))
+    print(f"serve RSS growth: {doc['rss_mib_per_1000_phones']:.1f} MiB per 1000 phones")
+    print(doc["last_line"])
+
+
+if __name__ == "__main__":
+    main()
