@@ -104,6 +104,12 @@ class TooManyRequests(ServiceError):
         super().__init__(detail, headers={"Retry-After": retry_after_s})
 
 
+class EnrollmentThrottled(TooManyRequests):
+    """429: registrations from this admin credential or client IP are over their rate (E4)."""
+
+    code = "enrollment_throttled"
+
+
 class PayloadTooLarge(ServiceError):
     """413: the request body is over ``max_request_bytes``."""
 

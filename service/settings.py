@@ -83,6 +83,24 @@ class Settings(BaseSettings):
     ingest_burst_chunks: int = Field(
         600, ge=1, description="per device token: chunks accepted at once before the rate applies"
     )
+    enroll_rate_per_min: float = Field(
+        2.0,
+        ge=0,
+        description="registrations (POST /v1/buildings and /v1/devices) per minute accepted "
+        "per admin credential and, separately, per client IP, a token bucket "
+        "(service/ratelimit.py, RELIABILITY_TESTS E4); 0 turns it off",
+    )
+    enroll_burst: int = Field(
+        300,
+        ge=1,
+        description="registrations accepted at once per admin credential and per client IP "
+        "before the rate applies (a large building's phones, registered twice)",
+    )
+    enroll_alert_interval_s: float = Field(
+        60.0,
+        gt=0,
+        description="a throttled credential or IP is logged (warning) at most once this often, s",
+    )
     max_request_bytes: int = Field(
         1024 * 1024, gt=0, description="largest accepted HTTP request body (413 beyond), bytes"
     )

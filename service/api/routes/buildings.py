@@ -1,4 +1,5 @@
-"""``/v1/buildings``: registration (admin) and the read paths of CONTRACT §5."""
+"""``/v1/buildings``: registration (admin, throttled as in :mod:`.devices`) and the read paths
+of CONTRACT §5."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, Response
 
 from pipeline.contract import ID_PATTERN
-from service.api.deps import AdminDep, SessionDep, SettingsDep
+from service.api.deps import SessionDep, SettingsDep
+from service.api.routes.devices import THROTTLED, EnrollmentDep
 from service.api.schemas import AssessmentDoc, AssessmentRecord, BuildingIn, BuildingOut, Tag
 from service.errors import InvalidInput, NotFound
 from service.store import repository
@@ -73,7 +75,7 @@ def _require_building(session, building_id: str) -> Building:
 
 @router.post(
     "",
-    dependencies=[AdminDep],
+    dependencies=[EnrollmentDep],
     response_model=BuildingOut,
     status_code=201,
     summary="Register a building (CONTRACT §2); the same document again is a no-op",
@@ -82,6 +84,7 @@ def _require_building(session, building_id: str) -> Building:
         401: {"description": "X-Admin-Key missing or wrong"},
         409: {"description": "already registered with a different document"},
         422: {"description": "not a valid CONTRACT §2 building"},
+        429: THROTTLED,
     },
 )
 def register_building(

@@ -1,23 +1,90 @@
-"""``/v1/devices``: phone registration (admin). The answer carries the device's ingest token."""
+"""``/v1/devices``: phone registration (admin). The answer carries the device's ingest token.
+
+Registration (here and ``POST /v1/buildings``) is throttled (RELIABILITY_TESTS E4,
+:class:`service.ratelimit.EnrollmentThrottle`): every attempt spends one from its client
+IP's bucket before the admin key is checked (so key guessing is throttled too), and an
+authenticated one also from its admin credential's bucket. Over either: 429 with
+``Retry-After``, nothing registered.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import threading
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Response
+from fastapi import APIRouter, Depends, Path, Request, Response
 
 from pipeline.contract import ID_PATTERN
-from service.api.deps import AdminDep, SessionDep
+from service.api.deps import AdminDep, SessionDep, SettingsDep, admin_key_header, require_admin
 from service.api.schemas import DeviceIn, DeviceOut, DeviceRegistered
-from service.errors import NotFound
+from service.errors import EnrollmentThrottled, NotFound
+from service.ratelimit import EnrollmentThrottle, RateLimiter
 from service.store import repository
 
 router = APIRouter(prefix="/v1/devices", tags=["devices"])
 
+_THROTTLE_LOCK = threading.Lock()
+
+
+def enrollment_throttle(request: Request, settings: SettingsDep) -> EnrollmentThrottle:
+    """The app's registration throttle, made from its settings on first use.
+
+    Kept on ``app.state.enrollment_throttle`` (one per app, like the ingest limiter);
+    tests put their own there (a fake clock).
+    """
+    state = request.app.state
+    throttle = getattr(state, "enrollment_throttle", None)
+    if throttle is None:
+        with _THROTTLE_LOCK:
+            throttle = getattr(state, "enrollment_throttle", None)
+            if throttle is None:
+                throttle = EnrollmentThrottle(
+                    settings.enroll_rate_per_min,
+                    settings.enroll_burst,
+                    alert_interval_s=settings.enroll_alert_interval_s,
+                )
+                state.enrollment_throttle = throttle
+    return throttle
+
+
+def _spend(throttle: EnrollmentThrottle, kind: str, key: str, who: str) -> None:
+    wait_s = throttle.take(kind, key)
+    if wait_s is not None:
+        retry = RateLimiter.retry_after_header(wait_s)
+        raise EnrollmentThrottled(
+            f"registrations from {who} are over the limit of {throttle.rate_per_min:g} per "
+            f"minute (burst {throttle.burst:g}); retry in {retry} s",
+            retry_after_s=retry,
+        )
+
+
+def require_enrollment(
+    request: Request,
+    settings: SettingsDep,
+    key: Annotated[str | None, Depends(admin_key_header)],
+) -> None:
+    """Throttle by client IP, check the admin key (401), then throttle by credential."""
+    throttle = enrollment_throttle(request, settings)
+    ip = request.client.host if request.client is not None else "unknown"
+    _spend(throttle, "ip", ip, f"client IP {ip}")
+    require_admin(settings, key)
+    # the credential's bucket is keyed by a digest: the key itself never reaches the logs
+    digest = hashlib.sha256(key.encode("utf-8")).hexdigest()[:12]
+    _spend(throttle, "admin", f"sha256:{digest}", "this admin credential")
+
+
+EnrollmentDep = Depends(require_enrollment)
+THROTTLED = {
+    "description": "registrations from this client IP or admin credential are over their "
+    "rate (QUAKETAG_ENROLL_RATE_PER_MIN, QUAKETAG_ENROLL_BURST); see Retry-After",
+    "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "string"}}},
+}
+
 
 @router.post(
     "",
-    dependencies=[AdminDep],
+    dependencies=[EnrollmentDep],
     response_model=DeviceRegistered,
     status_code=201,
     summary="Register a phone (CONTRACT §1 metadata); returns its ingest token",
@@ -29,6 +96,7 @@ router = APIRouter(prefix="/v1/devices", tags=["devices"])
         401: {"description": "X-Admin-Key missing or wrong"},
         404: {"description": "the building is not registered"},
         422: {"description": "invalid metadata, or floor outside the building"},
+        429: THROTTLED,
     },
 )
 def register_device(body: DeviceIn, response: Response, session: SessionDep) -> DeviceRegistered:
