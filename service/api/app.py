@@ -21,7 +21,7 @@ from sqlalchemy import Engine
 from service import dashboard, migrations
 from service.api.routes import buildings, devices, events, exports, gaps, health, ingest
 from service.errors import PayloadTooLarge, install_exception_handlers
-from service.ratelimit import RateLimiter
+from service.ratelimit import EnrollmentThrottle, RateLimiter
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.store.models import Device
@@ -79,6 +79,11 @@ def create_app(
     app.state.listeners = list(listeners)
     app.state.rate_limiter = RateLimiter(
         settings.ingest_rate_chunks_per_s, settings.ingest_burst_chunks
+    )
+    app.state.enrollment_throttle = EnrollmentThrottle(
+        settings.enroll_rate_per_min,
+        settings.enroll_burst,
+        alert_interval_s=settings.enroll_alert_interval_s,
     )
     app.state.notify_ingest = lambda device, frames: _notify(app, device, frames)
 

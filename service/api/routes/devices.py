@@ -10,7 +10,6 @@ authenticated one also from its admin credential's bucket. Over either: 429 with
 from __future__ import annotations
 
 import hashlib
-import threading
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Request, Response
@@ -23,29 +22,6 @@ from service.ratelimit import EnrollmentThrottle, RateLimiter
 from service.store import repository
 
 router = APIRouter(prefix="/v1/devices", tags=["devices"])
-
-_THROTTLE_LOCK = threading.Lock()
-
-
-def enrollment_throttle(request: Request, settings: SettingsDep) -> EnrollmentThrottle:
-    """The app's registration throttle, made from its settings on first use.
-
-    Kept on ``app.state.enrollment_throttle`` (one per app, like the ingest limiter);
-    tests put their own there (a fake clock).
-    """
-    state = request.app.state
-    throttle = getattr(state, "enrollment_throttle", None)
-    if throttle is None:
-        with _THROTTLE_LOCK:
-            throttle = getattr(state, "enrollment_throttle", None)
-            if throttle is None:
-                throttle = EnrollmentThrottle(
-                    settings.enroll_rate_per_min,
-                    settings.enroll_burst,
-                    alert_interval_s=settings.enroll_alert_interval_s,
-                )
-                state.enrollment_throttle = throttle
-    return throttle
 
 
 def _spend(throttle: EnrollmentThrottle, kind: str, key: str, who: str) -> None:
@@ -65,7 +41,8 @@ def require_enrollment(
     key: Annotated[str | None, Depends(admin_key_header)],
 ) -> None:
     """Throttle by client IP, check the admin key (401), then throttle by credential."""
-    throttle = enrollment_throttle(request, settings)
+    # made by create_app from the settings, like the ingest limiter (tests swap in a fake clock)
+    throttle: EnrollmentThrottle = request.app.state.enrollment_throttle
     ip = request.client.host if request.client is not None else "unknown"
     _spend(throttle, "ip", ip, f"client IP {ip}")
     require_admin(settings, key)
