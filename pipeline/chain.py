@@ -48,7 +48,12 @@ from pipeline.denoise import denoise_modwpt
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 2  # 2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method
+CONFIG_VERSION = 3
+"""2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
+floor consensus weighs phones equally and drops windows of persistent disagreement
+(:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
+the phones' own clocks (:func:`pipeline.sync.estimate_clock_offsets`); the band's
+bootstrap draws only phones the consensus kept."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -62,6 +67,9 @@ DEFAULT_CONFIG: dict = {
         "relative": consensus.RELATIVE,
         "floor_m_s2": consensus.FLOOR_M_S2,
         "dilation_s": consensus.DILATION_S,
+        "weight_cap_quantile": consensus.WEIGHT_CAP_QUANTILE,
+        "window_s": consensus.WINDOW_S,
+        "window_fraction": consensus.WINDOW_FRACTION,
     },
     "fuse": {"process_noise_m2_s4": fusion.DEFAULT_PROCESS_NOISE_M2_S4},
     "bridge": {"max_bridge_s": bridge.MAX_BRIDGE_S},
@@ -81,7 +89,7 @@ DEFAULT_CONFIG: dict = {
     },
     "tag": {"limits": DEFAULT_DRIFT_LIMITS},
 }
-"""Defaults of every step (version 1). ``merge_config`` applies overrides."""
+"""Defaults of every step (``CONFIG_VERSION``). ``merge_config`` applies overrides."""
 
 
 def merge_config(overrides: dict | None = None) -> dict:
@@ -130,6 +138,7 @@ class _Phone:
     x: np.ndarray | None = None  # denoised x on the building grid, pre-event mean removed
     valid: np.ndarray | None = None
     sliding: np.ndarray | None = None
+    consensus_bad: np.ndarray | None = None  # samples its floor mates outvoted
     noise_var_x: float = math.nan
     reject_reason: str | None = None
     info: dict = field(default_factory=dict)
@@ -500,6 +509,7 @@ def _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg) -> None:
         bad = consensus.disagreeing(acc[:, on], usable[:, on], np.sqrt(noise_var[on]), fs, params)
         usable[:, on] &= ~bad
         for j, i in enumerate(on):
+            live[i].consensus_bad = bad[:, j]
             live[i].info["consensus_rejected_fraction"] = round(float(bad[:, j].mean()), 4)
 
 
@@ -655,13 +665,20 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     return float(min(corner, cfg["integrate"]["corner_cap_f1_fraction"] * f1))
 
 
+BAND_MAX_DISPUTED_FRACTION = 0.25
+"""A phone outvoted by its floor mates on more of the shaking window than this is not
+drawn by the band's bootstrap."""
+
+
 def _bootstrap_band(
     live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
 ):
     """Per-story (low, high) of the peak drift over phone resamples and clock jitter.
 
-    Each replicate draws every measured floor's phones with replacement,
-    jitters every phone's clock by its offset sd, fuses by the inverse-variance
+    Each replicate draws every measured floor's phones with replacement (those
+    the consensus outvoted on over ``BAND_MAX_DISPUTED_FRACTION`` of the window
+    are left out, unless that leaves none), jitters every phone's clock by its
+    offset sd, fuses by the inverse-variance
     mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
     cheap enough to repeat), bridges (without the neighbours' shape) and
     integrates as the estimate does. The band is the replicate quantiles
@@ -676,12 +693,21 @@ def _bootstrap_band(
     rng = np.random.default_rng(params["band_seed"])
     sd = np.array([p.offset_sd_s for p in live])
     w = slice(window.start, window.end)
+    # Resample the phones the fusion leaned on: one that its floor mates outvoted
+    # through much of the shaking would otherwise be drawn as often as an honest one,
+    # and a few fakes would widen the band to another tag (bench/sybil.py).
+    disputed = np.array([p.consensus_bad[w].mean() for p in live])
+    kept = {}
+    for f in np.flatnonzero(measured):
+        members = np.flatnonzero(floors == f)
+        leaned_on = members[disputed[members] <= BAND_MAX_DISPUTED_FRACTION]
+        kept[f] = leaned_on if leaned_on.size else members
     peaks = np.full((n_rep, n_stories), np.nan)
     for b in range(n_rep):
         floor_acc = np.zeros((acc.shape[0], heights.size + 1))
         ok = measured.copy()
         for f in np.flatnonzero(measured):
-            members = np.flatnonzero(floors == f)
+            members = kept[f]
             pick = rng.choice(members, size=members.size, replace=True)
             shift_samples = rng.standard_normal(pick.size) * sd[pick] * fs
             a = np.column_stack(

@@ -1063,6 +1063,7 @@ def estimate_clock_offsets(
                 sd = math.hypot(est.sd_s, systematic) * math.sqrt(max(1.0, n_fl / 2.0))
                 coarse.append((stacked.index(f), stacked.index(g), est.lag_s, sd))
 
+    cross: list[_Obs] = []  # floor-to-floor observations, checked against the clocks below
     fine = None
     if n_fl - 1 >= floor_rank and coarse:
         init = _relative_floor_times(n_fl, coarse)
@@ -1102,7 +1103,7 @@ def estimate_clock_offsets(
                 for q, c in mean_coef[g].items():
                     coef[q] = coef.get(q, 0.0) - c / n_fl
             sd = math.hypot(jk_sd[k], systematic[k])
-            obs.append(_Obs(coef, float(delta[k]), sd))
+            cross.append(_Obs(coef, float(delta[k]), sd))
     else:
         if n_fl > 1 and coarse:
             notes.append(
@@ -1114,8 +1115,20 @@ def estimate_clock_offsets(
             coef = dict(mean_coef[f_a])
             for q, c in mean_coef[f_g].items():
                 coef[q] = coef.get(q, 0.0) - c
-            obs.append(_Obs(coef, lag_s, sd))
+            cross.append(_Obs(coef, lag_s, sd))
 
+    obs.extend(
+        _checked_against_clocks(
+            n_ph,
+            obs,
+            cross,
+            clock_sd_s,
+            clock_outlier_prob,
+            clock_outlier_max_s,
+            notes,
+            relative_to_mean=fine is not None,
+        )
+    )
     offset, cov, trusted = _solve_with_clock_prior(
         n_ph, obs, clock_sd_s, clock_outlier_prob, clock_outlier_max_s
     )
@@ -1294,6 +1307,92 @@ def _robust_floor(
     row_of = {id(o): r for r, o in enumerate(rows)}
     weights = [float(huber[row_of[id(o)]]) if id(o) in row_of else 0.0 for o in pair_obs]
     return kept, {p: v - mean for p, v in offs.items()}, weights
+
+
+CROSS_FLOOR_OUTLIER_Z = 3.0
+"""A floor-to-floor observation this many sd away from what the clocks say is dropped."""
+
+
+def _checked_against_clocks(
+    n_ph: int,
+    within: list[_Obs],
+    cross: list[_Obs],
+    clock_sd_s: float,
+    outlier_prob: float,
+    outlier_max_s: float,
+    notes: list[str],
+    *,
+    relative_to_mean: bool,
+) -> list[_Obs]:
+    """The floor-to-floor observations, screened by the phones' own clocks.
+
+    The floors' time bases are known twice, independently: from the
+    floor-to-floor correlation (a model of the building's motion, which
+    yielding, higher modes and sliding break) and from the NTP clocks of the
+    floor's phones (about ``clock_sd_s / sqrt(k)`` for k synced phones). On
+    10 bench buildings the model's floor errors had a median rms of 31 ms, up
+    to a few hundred ms where a strongly yielding building broke it, while its
+    own sd (jackknife, band changes) claimed a few ms; the clocks alone gave
+    10 ms. Each observation's residual against the clocks-only solution is
+    r = value - coef.x0, of variance sd^2 + coef' C0 coef. The spread of the
+    residuals (robust: 1.4826 MAD about their median) beyond that variance is
+    the model's systematic error; an observation more than
+    ``CROSS_FLOOR_OUTLIER_Z`` sd (that error included) from the clocks is
+    dropped (median rms 31 -> 8 ms). The kept ones keep their own sd: adding
+    the spread to it as well, so that the clocks pull every floor, made the
+    drifts of the 27 bench buildings worse (median error 11.1 -> 11.8 %).
+
+    Only floors with at least two synced phones are screened and enter the
+    spread (a lone phone's clock may be the one that is off). With fewer than
+    three such observations the spread cannot be estimated and only the screen
+    applies. ``relative_to_mean``: the observations are each floor against the
+    mean of all floors (the fine step), so a floor far off shifts all the
+    others by its share of the mean; their median residual is that shift and
+    is taken out of the kept values.
+    """
+    if not cross:
+        return []
+    x0, cov0, synced = _solve_with_clock_prior(
+        n_ph, within, clock_sd_s, outlier_prob, outlier_max_s
+    )
+    resid, var_pred, supported = [], [], []
+    for o in cross:
+        c = np.zeros(n_ph)
+        for p, v in o.coef.items():
+            c[p] = v
+        resid.append(o.value - float(c @ x0))
+        var_pred.append(float(c @ cov0 @ c))
+        # The clocks can overrule the lag only where each floor it ties has two or
+        # more synced phones that agree: one phone's clock may itself be off by a second,
+        # and a whole floor of agreeing clocks all off together is what is improbable.
+        sides = [c > 0] if relative_to_mean else [c > 0, c < 0]
+        supported.append(all(int(np.sum(synced & side)) >= 2 for side in sides))
+    r = np.array(resid)
+    v = np.array(var_pred)
+    sd = np.array([o.sd for o in cross])
+    ok = np.array(supported)
+    centre = float(np.median(r[ok])) if relative_to_mean and ok.sum() >= 3 else 0.0
+    systematic2 = 0.0
+    if ok.sum() >= 3:
+        spread = 1.4826 * float(np.median(np.abs(r[ok] - np.median(r[ok]))))
+        systematic2 = max(0.0, spread**2 - float(np.median(sd[ok] ** 2 + v[ok])))
+    kept = []
+    for o, ri, vi, si, sup in zip(cross, r, v, sd, ok, strict=True):
+        inflated = math.sqrt(si**2 + systematic2)
+        z = abs(ri - centre) / math.sqrt(inflated**2 + vi)
+        if sup and z > CROSS_FLOOR_OUTLIER_Z:
+            notes.append(
+                f"a floor-to-floor lag {ri * 1e3:+.0f} ms from the phones' clocks "
+                f"({z:.1f} sd) was dropped."
+            )
+            continue
+        kept.append(_Obs(o.coef, o.value - centre, si))
+    if systematic2 > 0:
+        notes.append(
+            f"floor-to-floor lags scatter {math.sqrt(systematic2) * 1e3:.1f} ms beyond their "
+            "own sd against the clocks; the screen allowed for it."
+        )
+    return kept
 
 
 def _solve_with_clock_prior(

@@ -401,3 +401,50 @@ def test_clock_offsets_across_floors_of_a_simulated_building():
             elif abs(floors[p] - floors[q]) == 1:
                 assert diff < 0.02  # adjacent floors: what a drift needs
             assert diff < 3.5 * sd
+
+
+def test_floor_lags_that_contradict_agreeing_clocks_are_dropped():
+    # Floors A, B, C hold two NTP-synced phones each (true offset 0); floor D one phone
+    # whose clock is 0.7 s off. Within each floor the phones are tied at 1 ms.
+    within = [sync._Obs({0: 1.0, 1: -1.0}, 0.0, 0.001),
+              sync._Obs({2: 1.0, 3: -1.0}, 0.0, 0.001),
+              sync._Obs({4: 1.0, 5: -1.0}, 0.0, 0.001)]  # fmt: skip
+
+    def floor_lag(f, g, value):  # mean offset of floor f minus that of floor g
+        return sync._Obs({f[0]: 0.5, f[1]: 0.5, **{p: -1.0 / len(g) for p in g}}, value, 0.003)
+
+    a, b, c, d = (0, 1), (2, 3), (4, 5), (6,)
+    cross = [
+        floor_lag(a, b, 0.0),
+        floor_lag(b, c, 0.2),  # a model failure: contradicts four agreeing clocks
+        floor_lag(a, c, 0.0),
+        floor_lag(c, d, -0.7),  # true: the lone phone's clock is the one that is off
+    ]
+    notes: list[str] = []
+    kept = sync._checked_against_clocks(7, within, cross, 0.02, 0.1, 1.0, notes,
+                                        relative_to_mean=False)  # fmt: skip
+    assert [o.value for o in kept] == [0.0, 0.0, -0.7]
+    assert any("dropped" in n for n in notes)
+    offset, _, trusted = sync._solve_with_clock_prior(7, within + kept, 0.02, 0.1, 1.0)
+    np.testing.assert_allclose(offset[:6], 0.0, atol=0.003)
+    assert abs(offset[6] - 0.7) < 0.005 and not trusted[6]
+
+
+def test_floor_lags_scattering_beyond_their_sd_widen_the_screen():
+    rng = np.random.default_rng(0)
+    n_fl = 8
+    phones = [(2 * f, 2 * f + 1) for f in range(n_fl)]
+    within = [sync._Obs({p: 1.0, q: -1.0}, 0.0, 0.001) for p, q in phones]
+    # Fine-step observations (each floor against the mean of all) claim 2 ms but scatter
+    # 50 ms, well beyond what two 20 ms clocks per floor (14 ms) can tell apart.
+    errors = rng.normal(0.0, 0.05, n_fl)
+    cross = []
+    for f, (p, q) in enumerate(phones):
+        coef = {k: -0.5 / n_fl for pair in phones for k in pair}
+        coef[p] += 0.5
+        coef[q] += 0.5
+        cross.append(sync._Obs(coef, float(errors[f] - errors.mean()), 0.002))
+    kept = sync._checked_against_clocks(2 * n_fl, within, cross, 0.02, 0.1, 1.0, [],
+                                        relative_to_mean=True)  # fmt: skip
+    assert len(kept) >= n_fl - 1
+    assert all(o.sd == 0.002 for o in kept)  # the spread widens the screen, not the sd
