@@ -30,8 +30,6 @@ Run: ``.venv/bin/python -m bench.sybil [--quick]`` (writes bench/results/sybil.m
 from __future__ import annotations
 
 import argparse
-import contextlib
-import functools
 import json
 import math
 import os
@@ -259,28 +257,10 @@ RULES: dict[str, dict] = {
     "previous": {"weight_cap_quantile": None, "window_fraction": 1.0},
     "current": {},
 }
-"""Consensus rules compared (:class:`pipeline.consensus.ConsensusParams` overrides):
+"""Consensus rules compared (overrides of the chain config's ``consensus`` step):
 ``previous`` is the rule before E5 (inverse-variance weights, per-sample rejection only);
 ``current`` is the module's defaults (equal weights, 1 s windows of persistent
 disagreement dropped)."""
-
-
-@contextlib.contextmanager
-def consensus_rule(overrides: dict):
-    """Run the chain with ``overrides`` of the consensus parameters.
-
-    The chain builds :class:`ConsensusParams` from its config's ``consensus`` step, whose
-    keys it validates against its defaults; the parameters added for E5 are not among
-    them yet, so the class is swapped for the bench's run instead.
-    """
-    from pipeline import chain, consensus
-
-    original = chain.consensus.ConsensusParams
-    chain.consensus.ConsensusParams = functools.partial(consensus.ConsensusParams, **overrides)
-    try:
-        yield
-    finally:
-        chain.consensus.ConsensusParams = original
 
 
 def chain_attack(
@@ -292,27 +272,27 @@ def chain_attack(
 
     n = len(facts["building"]["story_heights_m"])
     floors = fake_floors(placement, n)
-    with consensus_rule(RULES[rule]):
-        baseline = _slim(assess_folder(clean))
-        runs = []
-        for k in range(1, K_MAX + 1):
-            folder = attacked_folder(
-                clean, fakes_for(facts, floors, k), work / f"{rule}-{placement}-{k}"
-            )
-            started = time.perf_counter()
-            result = _slim(assess_folder(folder))
-            result.update(
-                k_per_floor=k, fakes=k * len(floors), s=round(time.perf_counter() - started, 1)
-            )
-            runs.append(result)
-            shutil.rmtree(folder)
-            print(
-                f"  {rule} {name} {placement} k={k}: {result['tag']} max "
-                f"{result['max_peak_idr']} ({len(result['fakes_used'])} fakes used)",
-                flush=True,
-            )
-            if result["tag"] == "red":
-                break
+    config = {"consensus": RULES[rule]} if RULES[rule] else None
+    baseline = _slim(assess_folder(clean, config))
+    runs = []
+    for k in range(1, K_MAX + 1):
+        folder = attacked_folder(
+            clean, fakes_for(facts, floors, k), work / f"{rule}-{placement}-{k}"
+        )
+        started = time.perf_counter()
+        result = _slim(assess_folder(folder, config))
+        result.update(
+            k_per_floor=k, fakes=k * len(floors), s=round(time.perf_counter() - started, 1)
+        )
+        runs.append(result)
+        shutil.rmtree(folder)
+        print(
+            f"  {rule} {name} {placement} k={k}: {result['tag']} max "
+            f"{result['max_peak_idr']} ({len(result['fakes_used'])} fakes used)",
+            flush=True,
+        )
+        if result["tag"] == "red":
+            break
     k_change = next((r["k_per_floor"] for r in runs if r["tag"] != baseline["tag"]), None)
     k_red = next((r["k_per_floor"] for r in runs if r["tag"] == "red"), None)
     return {
