@@ -204,9 +204,7 @@ def assess_baseline(
     heights = np.asarray(building.story_heights_m, dtype=float)
     n_floors = heights.size + 1
     recs = reading.recordings
-    rejected: list[tuple[int | None, str, str]] = [
-        (None, stem, f"unreadable: {reason}") for stem, reason in reading.failures
-    ]
+    rejected = reading.rejections()
     config = {
         "method": "conventional",
         "fs_hz": fs,

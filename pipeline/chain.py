@@ -168,9 +168,7 @@ def assess(
     heights = np.asarray(building.story_heights_m, dtype=float)
     n_floors = heights.size + 1
     fs = float(cfg["stamps"]["grid_fs_hz"])
-    rejected: list[tuple[int | None, str, str]] = [
-        (None, stem, f"unreadable: {reason}") for stem, reason in reading.failures
-    ]
+    rejected = reading.rejections()
     phones = [_Phone(rec=r, floor=r.metadata.floor) for r in reading.recordings]
     if not phones:
         return _unknown_result(building, cfg, rejected, "no readable recordings")

@@ -408,12 +408,28 @@ class FolderReading:
     """Everything read from one building's folder.
 
     ``recordings`` are the phones that read cleanly, sorted by stem;
-    ``failures`` are ``(stem, reason)`` for those that did not.
+    ``failures`` are ``(stem, reason)`` for those that did not, and
+    ``failed_metadata`` holds the metadata of the failed ones whose JSON is
+    valid (a CSV that does not parse still names its device and floor).
     """
 
     building: Building
     recordings: tuple[PhoneRecording, ...]
     failures: tuple[tuple[str, str], ...]
+    failed_metadata: dict[str, PhoneMetadata] = field(default_factory=dict)
+
+    def rejections(self) -> list[tuple[int | None, str, str]]:
+        """``(floor, device_id, reason)`` of every failure, as an assessment's
+        ``devices_rejected`` lists it; floor None (and the stem) where the JSON
+        itself could not be read."""
+        out = []
+        for stem, reason in self.failures:
+            meta = self.failed_metadata.get(stem)
+            if meta is None:
+                out.append((None, stem, f"unreadable: {reason}"))
+            else:
+                out.append((meta.floor, meta.device_id, f"unreadable: {reason}"))
+        return out
 
 
 def read_folder(folder: str | Path) -> FolderReading:
@@ -436,8 +452,21 @@ def read_folder(folder: str | Path) -> FolderReading:
     csv_stems = {p.stem for p in folder.glob("*.csv") if p.is_file()}
     json_stems = {p.stem for p in folder.glob("*.json") if p.is_file()} - {building_stem}
     failures: list[tuple[str, str]] = []
+    failed_metadata: dict[str, PhoneMetadata] = {}
+
+    def remember_metadata(stem: str) -> None:
+        try:
+            failed_metadata[stem] = read_metadata(
+                folder / f"{stem}.json",
+                n_stories=len(building.story_heights_m),
+                building_id=building.building_id,
+            )
+        except ValueError:
+            pass  # the JSON is what failed: the stem is all there is to name it by
+
     for stem in sorted(json_stems - csv_stems):
         failures.append((stem, f"{stem}.json has no {stem}.csv beside it"))
+        remember_metadata(stem)
     for stem in sorted(csv_stems - json_stems):
         failures.append((stem, f"{stem}.csv has no {stem}.json beside it"))
 
@@ -450,6 +479,7 @@ def read_folder(folder: str | Path) -> FolderReading:
             )
         except ValueError as exc:
             failures.append((stem, str(exc)))
+            remember_metadata(stem)
             continue
         device_id = recording.device_id
         if device_id in seen:
@@ -461,4 +491,5 @@ def read_folder(folder: str | Path) -> FolderReading:
         building=building,
         recordings=tuple(recordings),
         failures=tuple(sorted(failures)),
+        failed_metadata=failed_metadata,
     )

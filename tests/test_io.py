@@ -219,6 +219,9 @@ def test_read_folder_keeps_going_past_a_broken_phone(tmp_path):
     assert "none of the known formats" in reasons["b17-f1-p02"]
     assert "outside the building" in reasons["b17-f9-p01"]
     assert "no lonely.json" in reasons["lonely"]
+    # a phone whose CSV fails but whose JSON is valid is rejected on its own floor
+    floors = {device: floor for floor, device, _ in reading.rejections()}
+    assert floors == {"b17-f1-p02": 1, "b17-f9-p01": None, "lonely": None}
 
 
 def test_read_folder_repeated_device_id_is_a_failure(tmp_path):
