@@ -386,8 +386,19 @@ def _median(values) -> float:
     return statistics.median(values) if values else math.nan
 
 
+def band_hits(result: dict, truth: dict) -> tuple[int, int]:
+    """(stories whose 90 % band holds the true peak IDR, stories with a band)."""
+    if "error" in result:
+        return 0, 0
+    true = {s["story"]: s["peak_idr"] for s in truth["stories"]}
+    banded = [s for s in result["stories"] if "peak_idr_low" in s and "peak_idr_high" in s]
+    hits = sum(s["peak_idr_low"] <= true[s["story"]] <= s["peak_idr_high"] for s in banded)
+    return hits, len(banded)
+
+
 def score(result: dict, truth: dict) -> dict:
     errors = story_errors(result, truth)
+    hits, banded = band_hits(result, truth)
     strict = sticking_stories(truth, STICKING_MAX_SLIP_FRACTION)
     loose = sticking_stories(truth, STICKING_LOOSE_MAX_SLIP_FRACTION)
     tag = result.get("tag", "error")
@@ -401,6 +412,8 @@ def score(result: dict, truth: dict) -> dict:
         "tag_ok": tag == truth["tag"],
         "red_to_green": truth["tag"] == "red" and tag == "green",
         "unknown_stories": len(truth["stories"]) - len(errors),
+        "band_hits": hits,
+        "band_n": banded,
     }
 
 
@@ -532,6 +545,7 @@ def overall(rows: list[dict], method: str) -> dict:
             if k in lset:
                 loose.append(e)
     n = len(rows)
+    n_banded = sum(r[method]["band_n"] for r in rows)
     return {
         "median": _median(errs),
         "n_stories": len(errs),
@@ -544,6 +558,10 @@ def overall(rows: list[dict], method: str) -> dict:
         "unknown_stories": sum(r[method]["unknown_stories"] for r in rows),
         "unknown_tags": sum(r[method]["tag"] == "unknown" for r in rows),
         "errors_raised": sum(r[method]["tag"] == "error" for r in rows),
+        "band_coverage": (
+            sum(r[method]["band_hits"] for r in rows) / n_banded if n_banded else math.nan
+        ),
+        "n_banded": n_banded,
     }
 
 
@@ -638,6 +656,8 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
         f"| same, sticking < 0.5 % | {_pct(q['median_sticking_loose'])} "
         f"(n={q['n_sticking_loose']}) | {_pct(b['median_sticking_loose'])} "
         f"(n={b['n_sticking_loose']}) | |",
+        f"| 90 % band holds the true peak IDR | {_pct(q['band_coverage'])} "
+        f"(n={q['n_banded']}) | no band | 90 % |",
         f"| tag agreement | {_pct(q['tag_agreement'])} | {_pct(b['tag_agreement'])} | >= 95 % |",
         f"| red buildings tagged green | {q['red_to_green']} | {b['red_to_green']} | 0 |",
         f"| stories reported unknown | {q['unknown_stories']} | {b['unknown_stories']} | |",
