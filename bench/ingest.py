@@ -667,9 +667,13 @@ def markdown(runs: dict[str, dict]) -> str:
         "Where the time goes (cProfile of `Ingestor.handle_many` in-process, and the "
         "serve/api pairs above): per chunk, the frame decode and checks, the SHA-256 and the "
         "row, the executemany and the commit's fsync (one per zenoh batch of up to 1,024 "
-        "chunks, one per HTTP request), then the workers' detection on every stored chunk in "
-        "the same process. The bench's sender shares the 2 cores with the serve, and the "
-        "1-min load average (below) says how many other processes did too.",
+        "chunks, one per HTTP request), then the workers in the same process: every 0.25 s "
+        "tick their thread takes what was queued, reads the noise windows of devices new to "
+        "it in one query, and runs all the chunks through the devices' STA/LTA detectors "
+        "together (a device's chunks as one piece, all devices in one vectorised call, "
+        "`service.workers.detector.process_many`). The bench's sender shares the 2 cores "
+        "with the serve, and the 1-min load average (below) says how many other processes "
+        "did too.",
         "",
         "RSS of the serve process (VmRSS MiB) as phone groups finish sending:",
         "",

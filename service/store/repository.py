@@ -424,6 +424,40 @@ def latest_noise_profile(session: Session, device_id: str) -> NoiseProfile | Non
     ).first()
 
 
+NoiseStats = tuple[tuple[float, float, float], tuple[float, float, float]]
+"""A noise window's per-axis ``(mean, std)`` (m/s^2), what the detector takes."""
+
+
+def latest_noise_stats(session: Session, device_ids: Iterable[str]) -> dict[str, NoiseStats]:
+    """:func:`latest_noise_profile`'s mean and std for many devices, in one query per
+    :data:`STORED_LOOKUP_BATCH` devices: ``{device_id: (mean, std)}`` of those with a window.
+
+    For the workers, which look up every device new to them: one query per device was
+    most of their cost on a fresh batch of phones (the payload is not read).
+    """
+    ids = sorted(set(device_ids))
+    columns = (
+        NoiseProfile.device_id,
+        NoiseProfile.mean_x_m_s2,
+        NoiseProfile.mean_y_m_s2,
+        NoiseProfile.mean_z_m_s2,
+        NoiseProfile.std_x_m_s2,
+        NoiseProfile.std_y_m_s2,
+        NoiseProfile.std_z_m_s2,
+    )
+    found: dict[str, NoiseStats] = {}
+    for i in range(0, len(ids), STORED_LOOKUP_BATCH):
+        rows = session.execute(
+            select(*columns)
+            .where(NoiseProfile.device_id.in_(ids[i : i + STORED_LOOKUP_BATCH]))
+            # newest first, as latest_noise_profile: the first row of a device is its latest
+            .order_by(NoiseProfile.received_at.desc(), NoiseProfile.id.desc())
+        )
+        for device_id, mx, my, mz, sx, sy, sz in rows:
+            found.setdefault(device_id, ((mx, my, mz), (sx, sy, sz)))
+    return found
+
+
 def chunks_in_range(
     session: Session,
     device_id: str,

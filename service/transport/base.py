@@ -38,6 +38,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from pipeline.contract import ID_PATTERN
@@ -47,6 +48,7 @@ from service.errors import (
     Forbidden,
     PayloadTooLarge,
     ServiceError,
+    ServiceUnavailable,
     Unauthorized,
     WireError,
 )
@@ -216,10 +218,42 @@ class Ingestor:
         (:func:`~service.store.repository.store_chunks_of_devices`): one commit
         (one fsync) per batch instead of per chunk. Counts, refusal memory and
         the listeners hear of a chunk only after that commit.
+
+        The database down (SQLAlchemy's ``OperationalError``): every message not
+        refused or stored by then is refused with
+        :class:`~service.errors.ServiceUnavailable` (code ``unavailable``: send it
+        again later, as the HTTP routes' 503 says), not logged as an ingest bug;
+        what was committed before stays stored and is announced.
         """
         outcomes = [IngestOutcome(key=str(key), kind="?") for key, _, _ in messages]
-        chunks: list[tuple[IngestOutcome, Device, Frame]] = []
         fresh: dict[str, tuple[Device, list[Frame]]] = {}
+        noise_stored: set[int] = set()
+        try:
+            self._ingest(messages, outcomes, fresh, noise_stored)
+        except OperationalError as exc:
+            down = ServiceUnavailable(
+                f"the database is unavailable ({_reason(exc)}); the message was not stored: "
+                "send it again later"
+            )
+            for outcome in outcomes:
+                settled = outcome.accepted or outcome.duplicate or outcome.conflicting
+                if outcome.error is None and not settled and id(outcome) not in noise_stored:
+                    self._fail(outcome, down)
+        if self.notify is not None:
+            for device, frames in fresh.values():
+                self.notify(device, frames)
+        return outcomes
+
+    def _ingest(
+        self,
+        messages: Sequence[tuple[str, bytes, str | None]],
+        outcomes: list[IngestOutcome],
+        fresh: dict[str, tuple[Device, list[Frame]]],
+        noise_stored: set[int],
+    ) -> None:
+        """:meth:`handle_many`'s work: fills in ``outcomes`` and ``fresh`` (committed frames)
+        and ``noise_stored`` (ids of the outcomes of committed noise windows)."""
+        chunks: list[tuple[IngestOutcome, Device, Frame]] = []
         with session_scope(self.sessions) as session:
             if len(self._devices) > DEVICES_KEPT:  # bounded: start afresh
                 self._devices.clear()
@@ -233,6 +267,7 @@ class Ingestor:
                         chunks.append((outcome, device, frame))
                         continue
                     repository.store_noise(session, device.device_id, frame)
+                    noise_stored.add(id(outcome))
                     fresh.setdefault(device.device_id, (device, []))[1].append(frame)
                     self._count("stored")
                 except ServiceError as exc:
@@ -241,10 +276,6 @@ class Ingestor:
                     self._fail(outcome, WireError(str(exc)))
             if chunks:
                 self._store(session, chunks, fresh)
-        if self.notify is not None:
-            for device, frames in fresh.values():
-                self.notify(device, frames)
-        return outcomes
 
     def _check(
         self,
@@ -381,14 +412,20 @@ class Ingestor:
     # ----------------------------------------------------------------- status
 
     def status(self, key: str, token: str | None) -> dict[str, Any]:
-        """The ``status`` answer of a device; raises :class:`ServiceError` for a bad token/key."""
+        """The ``status`` answer of a device; raises :class:`ServiceError` for a bad token/key,
+        :class:`~service.errors.ServiceUnavailable` while the database is down."""
         where = parse_key(key)
-        with session_scope(self.sessions) as session:
-            device = self._authorise(
-                where, token, repository.device_for_token(session, token) if token else None
-            )
-            seqs = repository.stored_seqs(session, device.device_id)
-            noise = repository.latest_noise_profile(session, device.device_id) is not None
+        try:
+            with session_scope(self.sessions) as session:
+                device = self._authorise(
+                    where, token, repository.device_for_token(session, token) if token else None
+                )
+                seqs = repository.stored_seqs(session, device.device_id)
+                noise = repository.latest_noise_profile(session, device.device_id) is not None
+        except OperationalError as exc:
+            raise ServiceUnavailable(
+                f"the database is unavailable ({_reason(exc)}); ask again later"
+            ) from None
         with self._lock:
             rejected = list(self._rejections.get(device.device_id, ()))
         return {
@@ -398,6 +435,11 @@ class Ingestor:
             "noise_stored": noise,
             "rejected": rejected,
         }
+
+
+def _reason(exc: OperationalError) -> str:
+    """The driver's exception name: says what failed without the connection details."""
+    return type(exc.orig).__name__ if exc.orig is not None else "OperationalError"
 
 
 class Source(Protocol):

@@ -3,15 +3,27 @@
 The server side of HTTP is the REST API itself (:mod:`service.api.routes.ingest`).
 Every request is answered after commit, so the answer is the acknowledgement:
 a chunk the service listed as ``accepted`` or ``duplicate`` is stored. A 4xx
-answer raises :class:`DeliveryError` with the service's ``detail``; a 503 or a
-connection error is retried a few times (the request is idempotent), and a 429 (the
-device's ingest rate) after the ``Retry-After`` it names.
+answer raises :class:`DeliveryError` with the service's ``detail``; a 429 (the
+device's ingest rate) is sent again after the ``Retry-After`` it names.
+
+A 503 (the database is down, CONTRACT §5) or a connection error (the service
+restarting) is sent again, the request being idempotent by ``(device_id, seq)``,
+after a bounded exponential backoff: wait ``i`` (from 0) is
+``min(BACKOFF_MAX_S, max(BACKOFF_FIRST_S * 2**i, Retry-After))``, the server's
+``Retry-After`` (seconds) a lower bound, as RFC 9110 §10.2.3 asks of a client,
+and the doubling keeping a thousand phones from hammering a recovering service
+(the AWS Architecture Blog's "Exponential Backoff and Jitter", 2015, without the
+jitter: the phones' own clocks and sends are spread already). The waits of one
+request end ``retry_budget_s`` after its first attempt (60 s by default, which
+covers a database restart, reliability test C3): a resend that would start past
+that raises :class:`DeliveryError` with the last answer (or connection error). ``sleep`` and
+``clock`` are injectable so tests run the policy without waiting.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import httpx
 
@@ -19,48 +31,83 @@ from service import wire
 from service.transport.base import DeliveryError, DeviceRef
 from service.wire import Frame
 
-RETRIES = 3
-"""Attempts per request on 503 or a connection error (idempotent by ``(device_id, seq)``)."""
+RETRY_BUDGET_S = 60.0
+"""Default of ``HttpSender(retry_budget_s=)``: seconds from a request's first attempt within
+which it is sent again on 503 or no connection."""
+
+BACKOFF_FIRST_S = 0.5
+"""The first wait after a 503 or a connection error; each further wait doubles it."""
+
+BACKOFF_MAX_S = 15.0
+"""The longest single wait after a 503 or a connection error (``Retry-After`` included)."""
 
 RATE_LIMIT_RETRIES = 10
 """Attempts per request answered 429, each after its ``Retry-After`` (at most 30 s)."""
 
 
-def _retry_after_s(response: httpx.Response) -> float:
+def _retry_after_s(response: httpx.Response, default_s: float = 1.0) -> float:
+    """The answer's ``Retry-After`` in seconds; ``default_s`` if absent, or an HTTP date."""
     try:
-        return max(0.0, float(response.headers.get("Retry-After", "1")))
-    except ValueError:  # an HTTP date: wait a second and ask again
-        return 1.0
+        return max(0.0, float(response.headers.get("Retry-After", default_s)))
+    except ValueError:  # an HTTP date: wait the default and ask again
+        return default_s
+
+
+def backoff_s(attempt: int, retry_after_s: float = 0.0) -> float:
+    """The wait before resend ``attempt`` (0 first) after a 503 or no connection (module doc)."""
+    doubled = BACKOFF_FIRST_S * 2.0 ** min(attempt, 32)  # 2**32 x 0.5 s: past any cap
+    return min(BACKOFF_MAX_S, max(doubled, retry_after_s))
 
 
 class HttpSender:
     """Client side over the REST ingest routes; ``batch`` chunks per request at most."""
 
-    def __init__(self, api: str, *, batch: int = 50, timeout_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        api: str,
+        *,
+        batch: int = 50,
+        timeout_s: float = 30.0,
+        retry_budget_s: float = RETRY_BUDGET_S,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not retry_budget_s >= 0:
+            raise ValueError(f"retry_budget_s must be >= 0 seconds, got {retry_budget_s}")
         self.client = httpx.Client(base_url=api.rstrip("/"), timeout=timeout_s)
         self.batch = batch
+        self.retry_budget_s = float(retry_budget_s)
+        self.sleep = sleep
+        self.clock = clock
         self._stored: dict[str, set[int]] = {}
 
     def _post(self, path: str, device: DeviceRef, body: bytes) -> dict:
         headers = {"Authorization": f"Bearer {device.token}", "Content-Type": wire.MEDIA_TYPE}
         attempt = limited = 0
+        deadline = self.clock() + self.retry_budget_s
         while True:
             try:
                 response = self.client.post(path, content=body, headers=headers)
             except httpx.TransportError as exc:
+                wait_s = backoff_s(attempt)
+                if self.clock() + wait_s > deadline:
+                    raise DeliveryError(
+                        f"POST {path} for {device.device_id}: {exc} ({attempt + 1} attempt(s) "
+                        f"within the {self.retry_budget_s:g} s retry budget)"
+                    ) from exc
+                self.sleep(wait_s)
                 attempt += 1
-                if attempt == RETRIES:
-                    raise DeliveryError(f"POST {path} for {device.device_id}: {exc}") from exc
-                time.sleep(0.5 * attempt)
                 continue
             if response.status_code == 429 and limited < RATE_LIMIT_RETRIES - 1:
                 limited += 1
-                time.sleep(min(30.0, _retry_after_s(response)))
+                self.sleep(min(30.0, _retry_after_s(response)))
                 continue
-            if response.status_code == 503 and attempt < RETRIES - 1:
-                attempt += 1
-                time.sleep(0.5 * attempt)
-                continue
+            if response.status_code == 503:
+                wait_s = backoff_s(attempt, _retry_after_s(response, 0.0))
+                if self.clock() + wait_s <= deadline:
+                    self.sleep(wait_s)
+                    attempt += 1
+                    continue
             break
         if response.status_code >= 400:
             try:

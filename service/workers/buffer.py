@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.units import NS_PER_S
 from service.transport.base import DeviceInfo
 from service.wire import Frame
-from service.workers.detector import StaLta, Trigger
+from service.workers.detector import StaLta, Trigger, process_many
 
 MAX_PENDING_CHUNKS = 64
 """Chunks the reorder buffer holds at most (on top of the sample bound)."""
@@ -77,8 +77,14 @@ class DeviceStream:
     def triggered(self) -> bool:
         return self.detector.trigger is not None
 
-    def add(self, frame: Frame, now_wall_s: float) -> tuple[list[Frame], bool]:
-        """Take one chunk; ``(frames run through the detector now, whether it was late)``."""
+    def add(
+        self, frame: Frame, now_wall_s: float, batch: DetectionBatch | None = None
+    ) -> tuple[list[Frame], bool]:
+        """Take one chunk; ``(frames run through the detector now, whether it was late)``.
+
+        With ``batch`` the frames are held in it and run by :meth:`DetectionBatch.run`
+        (which must come before the stream's triggers are read) instead of now.
+        """
         self.last_wall_s = now_wall_s
         if self.next_seq is None:
             self.next_seq = frame.seq
@@ -87,9 +93,9 @@ class DeviceStream:
             self.late_chunks += 1
             return [], True
         self.pending[frame.seq] = _Pending(frame, now_wall_s)
-        ran = self._run_ready()
+        ran = self._run_ready(batch)
         if self._over_bounds():
-            ran += self.flush()
+            ran += self.flush(batch=batch)
         return ran, False
 
     def _over_bounds(self) -> bool:
@@ -103,7 +109,9 @@ class DeviceStream:
         span_ns = max(f.t_last_ns for f in held) - min(f.t_first_ns for f in held)
         return span_ns > self.reorder_s * NS_PER_S
 
-    def flush(self, now_wall_s: float | None = None) -> list[Frame]:
+    def flush(
+        self, now_wall_s: float | None = None, batch: DetectionBatch | None = None
+    ) -> list[Frame]:
         """Give up the gap before the held chunks (all of them, or those older than reorder_s)."""
         ran: list[Frame] = []
         while self.pending:
@@ -114,26 +122,30 @@ class DeviceStream:
             assert self.next_seq is not None
             self.skipped_seqs += oldest - self.next_seq
             self.next_seq = oldest
-            ran += self._run_ready()
+            ran += self._run_ready(batch)
         return ran
 
-    def _run_ready(self) -> list[Frame]:
+    def _run_ready(self, batch: DetectionBatch | None) -> list[Frame]:
         ran = []
         while self.next_seq in self.pending:
             frame = self.pending.pop(self.next_seq).frame
-            self._detect(frame)
+            # the detector does not read latest_ns: it may run later, in a batch
+            self.latest_ns = (
+                frame.t_last_ns if self.latest_ns is None else max(self.latest_ns, frame.t_last_ns)
+            )
+            if batch is None:
+                self.detected(self.detector.process(frame.time_ns, frame.acc_m_s2))
+            else:
+                batch.hold(self, frame)
             ran.append(frame)
             self.next_seq += 1
         return ran
 
-    def _detect(self, frame: Frame) -> None:
-        touched = self.detector.process(frame.time_ns, frame.acc_m_s2)
+    def detected(self, touched: list[Trigger]) -> None:
+        """Record the triggers the detector started or ended in a chunk (its ``process``)."""
         for trigger in touched:
             if not self.triggers or self.triggers[-1] is not trigger:
                 self.triggers.append(trigger)
-        self.latest_ns = (
-            frame.t_last_ns if self.latest_ns is None else max(self.latest_ns, frame.t_last_ns)
-        )
         self.expire()
 
     def expire(self) -> None:
@@ -154,3 +166,47 @@ class DeviceStream:
         else:
             mean, std = frame_or_stats
         self.detector.set_noise(mean, std)
+
+
+class DetectionBatch:
+    """Chunks of many device streams, held for their detectors and run together.
+
+    The building workers take a burst of queued chunks (one per phone and zenoh batch,
+    say a thousand phones; or a hundred per phone and HTTP request) through the
+    streams with a batch, then :meth:`run` it: each stream's held chunks, in the order
+    they were released, go through its detector as one piece (the detector's result
+    on a stream does not depend on where it is cut into chunks,
+    :func:`~service.workers.detector._ema`), the pieces of all streams in one
+    :func:`~service.workers.detector.process_many` call. The streams' trigger
+    histories are complete once :meth:`run` returns.
+    """
+
+    def __init__(self) -> None:
+        self._held: dict[int, tuple[DeviceStream, list[Frame]]] = {}
+
+    def __len__(self) -> int:
+        return sum(len(frames) for _, frames in self._held.values())
+
+    def hold(self, stream: DeviceStream, frame: Frame) -> None:
+        """Queue ``frame`` for ``stream``'s detector, after the stream's chunks held before."""
+        entry = self._held.get(id(stream))
+        if entry is None:
+            entry = self._held[id(stream)] = (stream, [])
+        entry[1].append(frame)
+
+    def run(self) -> None:
+        """Run every held chunk through its detector; the batch is empty afterwards."""
+        held = list(self._held.values())
+        self._held = {}
+        pieces = [
+            (stream.detector, f[0].time_ns, f[0].acc_m_s2)
+            if len(f) == 1
+            else (
+                stream.detector,
+                np.concatenate([frame.time_ns for frame in f]),
+                np.concatenate([frame.acc_m_s2 for frame in f]),
+            )
+            for stream, f in held
+        ]
+        for (stream, _), touched in zip(held, process_many(pieces), strict=True):
+            stream.detected(touched)

@@ -45,7 +45,7 @@ from pipeline.units import NS_PER_S
 from service.settings import Settings
 from service.transport.base import DeviceInfo
 from service.wire import Frame
-from service.workers.buffer import DeviceStream
+from service.workers.buffer import DetectionBatch, DeviceStream
 from service.workers.coincidence import Interval, coincidences, qualifies
 from service.workers.detector import StaLta
 
@@ -245,12 +245,19 @@ class BuildingWorker:
     def add_noise(self, info: DeviceInfo, frame: Frame) -> None:
         self.stream(info).set_noise(frame)
 
-    def add_chunks(self, info: DeviceInfo, frames: list[Frame], now_wall_s: float) -> None:
-        """Chunks newly stored for one device (any order)."""
+    def add_chunks(
+        self,
+        info: DeviceInfo,
+        frames: list[Frame],
+        now_wall_s: float,
+        batch: DetectionBatch | None = None,
+    ) -> None:
+        """Chunks newly stored for one device (any order); detection in ``batch`` if given
+        (:class:`~service.workers.buffer.DetectionBatch`: run it before :meth:`step`)."""
         stream = self.stream(info)
         self.last_data_wall_s = now_wall_s
         for frame in frames:
-            stream.add(frame, now_wall_s)  # late or not, the store has it: it may re-assess
+            stream.add(frame, now_wall_s, batch)  # late or not, the store has it: may re-assess
             self._in_window_after_assessment(frame, now_wall_s)
 
     def _in_window_after_assessment(self, frame: Frame, now_wall_s: float) -> None:

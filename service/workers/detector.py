@@ -23,18 +23,27 @@ does not raise the LTA and end its own trigger. A trigger longer than
 ``max_trigger_s`` is ended there and the baselines restart from the current
 data (a phone knocked over must not stay triggered for ever).
 
-Times are the phone's own stamps (data time, int64 UNIX epoch ns).
+Times are the phone's own stamps (data time, int64 UNIX epoch ns). The
+result on a stream does not depend on how it is cut into chunks, to the
+last bit (:func:`_ema`): the workers run a device's queued chunks as one
+piece, and many devices' pieces together (:func:`process_many`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import lfilter
 
 from pipeline.units import NS_PER_S
+
+BATCH_SAMPLES = 2**16
+"""Samples (of all stacked chunks together) per vectorised step of :func:`process_many`: its
+float64 temporaries stay near 1.5 MiB each, so a burst of many phones does not leave the
+allocator holding tens of MiB (the cost of a call is amortised well before that size)."""
 
 NOISE_ENERGY_MIN_M2_S4 = 1e-12
 """Floor of the noise energy (m^2/s^4): keeps the ratio finite for a perfectly quiet input."""
@@ -53,10 +62,16 @@ class Trigger:
         return latest_ns if self.off_ns is None else self.off_ns
 
 
-def _ema(x: np.ndarray, alpha: float, state: float) -> np.ndarray:
-    """``y[n] = (1 - alpha) y[n-1] + alpha x[n]`` along axis 0, from ``y[-1] = state``."""
-    zi = np.asarray([(1.0 - alpha) * state], dtype=float)
-    y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, zi=zi)
+def _ema(x: np.ndarray, alpha: float, state: float | np.ndarray) -> np.ndarray:
+    """``y[n] = (1 - alpha) y[n-1] + alpha x[n]`` along axis 0, from ``y[-1] = state``.
+
+    The state carried from one call to the next is an output ``y[n]`` itself, and
+    ``(1 - alpha) * y[n]`` is exactly the filter's own internal state after ``n``
+    (``lfilter``'s transposed direct form II with ``b = [alpha]``, ``a = [1, alpha - 1]``):
+    a stream filtered chunk by chunk is filtered bit for bit as in one piece.
+    """
+    zi = ((1.0 - alpha) * np.asarray(state, dtype=float))[None, ...]
+    y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, axis=0, zi=zi)
     return y
 
 
@@ -140,14 +155,10 @@ class StaLta:
     def _quiet_segment(self, t, acc, i, touched) -> int:
         """Baselines track the data until the ratio reaches the trigger; returns the next index."""
         x = acc[i:]
+        m = _ema(x, self.alpha_lta, self.mean)  # m[j]: the resting mean after sample j
         mean_prev = np.empty_like(x)
         mean_prev[0] = self.mean
-        if x.shape[0] > 1:
-            zi = (1.0 - self.alpha_lta) * self.mean
-            m, _ = lfilter(
-                [self.alpha_lta], [1.0, self.alpha_lta - 1.0], x[:-1], axis=0, zi=zi[None, :]
-            )
-            mean_prev[1:] = m
+        mean_prev[1:] = m[:-1]
         cf = np.sum((x - mean_prev) ** 2, axis=1)
         sta = _ema(cf, self.alpha_sta, self.sta)
         lta = _ema(cf, self.alpha_lta, self.lta)
@@ -157,7 +168,7 @@ class StaLta:
         hits = np.flatnonzero(armed & (ratio >= self.trigger_ratio))
         k = x.shape[0] - 1 if hits.size == 0 else int(hits[0])
         # state after sample k (the trigger sample belongs to the quiet baselines)
-        self.mean = mean_prev[k] + self.alpha_lta * (x[k] - mean_prev[k])
+        self.mean = m[k].copy()  # not a view: it would keep all of m alive
         self.sta, self.lta = float(sta[k]), float(lta[k])
         self.seen += k + 1
         if hits.size:
@@ -189,3 +200,84 @@ class StaLta:
                 self.mean = x[k].copy()
                 self.lta = self.sta = max(float(sta[k]), self._floor())
         return i + k + 1
+
+
+def process_many(chunks: Sequence[tuple[StaLta, np.ndarray, np.ndarray]]) -> list[list[Trigger]]:
+    """:meth:`StaLta.process` of many detectors' chunks at once, one chunk per detector.
+
+    ``chunks`` holds ``(detector, time_ns, acc_m_s2)``; the result is each
+    chunk's :meth:`~StaLta.process` result, in order. Quiet detectors whose
+    chunks have the same length and time constants are stacked and run with
+    one ``lfilter`` call per recursion (the resting mean, the STA, the LTA),
+    the rows filtered independently with the arithmetic of
+    :meth:`~StaLta._quiet_segment`; the one ``process`` per chunk and device,
+    whose fixed cost (the ``lfilter`` calls on 200 samples) was most of the
+    workers' time per chunk, is then one per batch. A stacked chunk that
+    reaches its trigger, a triggered detector, and any other chunk are handed
+    to :meth:`~StaLta.process` itself, so the results are the same, bit for
+    bit (tests/service/test_detector.py checks it against ``process``).
+    """
+    if len({id(c[0]) for c in chunks}) != len(chunks):
+        raise ValueError("process_many takes at most one chunk per detector")
+    out: list[list[Trigger] | None] = [None] * len(chunks)
+    groups: dict[tuple[float, float, int], list[int]] = {}
+    for i, (det, t, acc) in enumerate(chunks):
+        n = np.shape(t)[0] if np.ndim(t) == 1 else -1
+        if det.trigger is None and n > 0 and np.shape(acc) == (n, 3):
+            if det.mean is None:  # as process does on a detector's first chunk
+                det.mean = np.asarray(acc[0], dtype=float).copy()
+            groups.setdefault((det.alpha_sta, det.alpha_lta, n), []).append(i)
+        else:
+            out[i] = det.process(t, acc)
+    for (alpha_sta, alpha_lta, n), same in groups.items():
+        step = max(1, BATCH_SAMPLES // n)
+        for first in range(0, len(same), step):
+            _stacked(chunks, same[first : first + step], alpha_sta, alpha_lta, n, out)
+    return out  # type: ignore[return-value]  # every slot is filled above
+
+
+def _stacked(
+    chunks: Sequence[tuple[StaLta, np.ndarray, np.ndarray]],
+    members: list[int],
+    alpha_sta: float,
+    alpha_lta: float,
+    n: int,
+    out: list[list[Trigger] | None],
+) -> None:
+    """:func:`process_many` for ``chunks[members]``: quiet detectors, chunks of ``n`` samples."""
+    dets = [chunks[i][0] for i in members]
+    x = np.stack([chunks[i][2] for i in members]).astype(float)  # (k, n, 3)
+    mean = np.stack([d.mean for d in dets])
+    m, _ = lfilter(  # as _ema, along axis 1
+        [alpha_lta], [1.0, alpha_lta - 1.0], x, axis=1, zi=((1.0 - alpha_lta) * mean)[:, None]
+    )
+    mean_prev = np.empty_like(x)
+    mean_prev[:, 0] = mean
+    mean_prev[:, 1:] = m[:, :-1]
+    cf = np.sum((x - mean_prev) ** 2, axis=2)
+    sta = _ema_rows(cf, alpha_sta, np.array([d.sta for d in dets]))
+    lta = _ema_rows(cf, alpha_lta, np.array([d.lta for d in dets]))
+    floor = np.array([d._floor() for d in dets])
+    ratio = sta / np.maximum(lta, floor[:, None])
+    seen = np.array([d.seen for d in dets])[:, None] + np.arange(1, n + 1)
+    warm = np.array([[d.warmup_samples] for d in dets])
+    noisy = np.array([[d.noise_energy is not None] for d in dets])
+    level = np.array([[d.trigger_ratio] for d in dets])
+    hit = (((seen >= warm) | noisy) & (ratio >= level)).any(axis=1)
+    new_mean = m[:, -1].copy()  # not a view: it would keep all of m alive
+    for row, i in enumerate(members):
+        det, t, acc = chunks[i]
+        if hit[row]:
+            out[i] = det.process(t, acc)  # nothing of det was changed above but its mean
+            continue
+        det.mean = new_mean[row]
+        det.sta, det.lta = float(sta[row, -1]), float(lta[row, -1])
+        det.seen += n
+        out[i] = []
+
+
+def _ema_rows(x: np.ndarray, alpha: float, state: np.ndarray) -> np.ndarray:
+    """:func:`_ema` of each row of ``x`` (k, n) from its own ``state[k]``, along axis 1."""
+    zi = ((1.0 - alpha) * state)[:, None]
+    y, _ = lfilter([alpha], [1.0, alpha - 1.0], x, axis=1, zi=zi)
+    return y

@@ -14,7 +14,12 @@ Data flow::
   :data:`QUEUE_PUT_TIMEOUT_S` the message is dropped for detection only (the
   data is stored already) and counted in ``dropped``.
 - The worker thread is the only one that touches the building states; it
-  wakes at least every ``tick_s`` (wall) for the wall-clock rules.
+  wakes at least every ``tick_s`` (wall) for the wall-clock rules. It takes
+  what is queued as one burst (:meth:`Workers._handle_burst`): the noise
+  windows of devices new to it in one query, and the chunks of all the
+  burst's devices through their detectors together
+  (:func:`~service.workers.detector.process_many`, vectorised over devices,
+  the results those of one chunk at a time), then one step of every building.
 - One job thread runs assessments one after another; the chain itself runs in
   ``chain_executor`` (``None``: in the job thread), so neither the API nor
   ingest waits for it.
@@ -62,6 +67,7 @@ from service.transport.base import DeviceInfo
 from service.wire import Frame, FrameKind
 from service.workers import recovery
 from service.workers.assessment import load_reading, run_chain
+from service.workers.buffer import DetectionBatch
 from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
 
 log = logging.getLogger(__name__)
@@ -193,28 +199,20 @@ class Workers:
         """The stored events first, then the history, with no step in between: an event is
         not due before its data is back, and the history is never late data to it."""
         self._worker(plan.building_id).resume(plan.events, plan.consumed_until_ns)
-        for info, frames in history:
-            if frames:
-                self._data(info, frames)
+        self._handle_burst([("data", info, frames) for info, frames in history if frames])
 
     def _run(self) -> None:
         next_tick = self.clock()
         while True:
-            timeout = max(0.0, next_tick - self.clock())
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                item = None
-            if item is not None:
-                self._handle(item)
-                continue_draining = True
-                while continue_draining:  # a burst: take all that is there before stepping
-                    try:
-                        self._handle(self._queue.get_nowait())
-                    except queue.Empty:
-                        continue_draining = False
+            # paced by the tick, not woken per message: what queued meanwhile is one burst
+            # (a thread woken per message takes the GIL from ingest for a few chunks at a
+            # time, and steps every building after each)
+            self._stopping.wait(max(0.0, next_tick - self.clock()))
+            items = self._take_all()
+            if items:
+                self._handle_burst(items)
             now = self.clock()
-            if now >= next_tick or item is not None:
+            if now >= next_tick or items:
                 self._step_all(now)
                 next_tick = now + self.tick_s
             if self._stopping.is_set() and self._queue.empty():
@@ -227,13 +225,20 @@ class Workers:
         with self._idle:
             self._idle.wait(timeout=self.tick_s)
 
+    def _take_all(self) -> list[tuple]:
+        """Every message queued now (at most :data:`QUEUE_SIZE` more arrive meanwhile)."""
+        items = []
+        for _ in range(QUEUE_SIZE):
+            try:
+                items.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        return items
+
     def drain(self) -> None:
         """Synchronous mode: handle every queued message now."""
-        while True:
-            try:
-                self._handle(self._queue.get_nowait())
-            except queue.Empty:
-                return
+        while items := self._take_all():
+            self._handle_burst(items)
 
     def tick(self) -> None:
         """Synchronous mode: handle queued messages, then one step of every building."""
@@ -243,12 +248,37 @@ class Workers:
 
     # ---------------------------------------------------------------- handling
 
+    def _handle_burst(self, items: Sequence[tuple]) -> None:
+        """Messages in their order, the data ones' detection batched (module docstring).
+
+        The devices new to the workers get their noise windows in one query, and the
+        chunks of consecutive data messages go through the detectors in one
+        :class:`~service.workers.buffer.DetectionBatch`, run before any other message.
+        """
+        batch = DetectionBatch()
+        noise = self._noise_of(items)
+        for item in items:
+            if item[0] == "data":
+                try:
+                    self._data(item[1], item[2], noise, batch)
+                except Exception:
+                    log.exception("worker: handling data of %s failed", item[1].device_id)
+                continue
+            self._run_batch(batch)
+            self._handle(item)
+        self._run_batch(batch)
+
+    def _run_batch(self, batch: DetectionBatch) -> None:
+        try:
+            batch.run()
+        except Exception:
+            log.exception("worker: detection of a batch of chunks failed")
+
     def _handle(self, item: tuple) -> None:
+        """A message other than data (:meth:`_handle_burst` takes those)."""
         kind = item[0]
         try:
-            if kind == "data":
-                self._data(item[1], item[2])
-            elif kind == "resume":
+            if kind == "resume":
                 self._restore(item[1], item[2])
             elif kind == "done":
                 _, building_id, event_id, ok = item
@@ -265,7 +295,13 @@ class Workers:
             self.buildings[building_id] = worker
         return worker
 
-    def _data(self, info: DeviceInfo, frames: list[Frame]) -> None:
+    def _data(
+        self,
+        info: DeviceInfo,
+        frames: list[Frame],
+        noise: dict[str, repository.NoiseStats],
+        batch: DetectionBatch,
+    ) -> None:
         worker = self._worker(info.building_id)
         fresh = info.device_id not in worker.devices
         stream = worker.stream(info)
@@ -274,22 +310,38 @@ class Workers:
             self.counts["noise"] += 1
             return
         if fresh and stream.detector.noise_energy is None:
-            self._load_noise(stream)
-        worker.add_chunks(info, frames, self.clock())
+            stats = noise.get(info.device_id)
+            if stats is None:
+                log.debug("%s: no noise window stored yet; detector warms up", info.device_id)
+            else:
+                stream.set_noise(stats)
+        worker.add_chunks(info, frames, self.clock(), batch)
         self.counts["chunks"] += len(frames)
 
-    def _load_noise(self, stream) -> None:
-        with session_scope(self.sessions) as session:
-            profile = repository.latest_noise_profile(session, stream.info.device_id)
-        if profile is None:
-            log.debug("%s: no noise window stored yet; detector warms up", stream.info.device_id)
-            return
-        stream.set_noise(
-            (
-                (profile.mean_x_m_s2, profile.mean_y_m_s2, profile.mean_z_m_s2),
-                (profile.std_x_m_s2, profile.std_y_m_s2, profile.std_z_m_s2),
+    def _noise_of(self, items: Sequence[tuple]) -> dict[str, repository.NoiseStats]:
+        """The stored noise windows of the chunks' devices the workers do not follow yet.
+
+        The database down: none (logged); those devices' detectors warm up on their data.
+        """
+        new = set()
+        for item in items:
+            if item[0] == "data" and item[2][0].kind is FrameKind.CHUNK:
+                worker = self.buildings.get(item[1].building_id)
+                if worker is None or item[1].device_id not in worker.devices:
+                    new.add(item[1].device_id)
+        if not new:
+            return {}
+        try:
+            with session_scope(self.sessions) as session:
+                return repository.latest_noise_stats(session, new)
+        except OperationalError as exc:
+            log.warning(
+                "the database is unavailable (%s): %d new device(s) start without their "
+                "noise windows (their detectors warm up on their own data)",
+                type(exc.orig).__name__ if exc.orig is not None else "OperationalError",
+                len(new),
             )
-        )
+            return {}
 
     def _step_all(self, now: float) -> None:
         for building_id, worker in list(self.buildings.items()):

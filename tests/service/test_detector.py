@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -9,8 +10,9 @@ import pytest
 
 from service.transport.base import DeviceInfo
 from service.wire import Frame, FrameKind
-from service.workers.buffer import MAX_PENDING_CHUNKS, DeviceStream
-from service.workers.detector import StaLta
+from service.workers import detector as detector_module
+from service.workers.buffer import MAX_PENDING_CHUNKS, DetectionBatch, DeviceStream
+from service.workers.detector import StaLta, process_many
 
 FS_HZ = 200.0
 NOISE_SD = 0.01  # m/s^2 per axis
@@ -168,3 +170,191 @@ def test_the_trigger_history_is_bounded_in_count_and_in_data_time():
     assert len(s.triggers) >= 2
     horizon = s.latest_ns - 60 * 1_000_000_000
     assert all(trig.end_ns(s.latest_ns) >= horizon for trig in s.triggers)
+
+
+# --------------------------------------------------------------------------- batched detection
+
+
+def bursty_records(k: int, duration_s: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` phones' records of ``duration_s``: noise plus random steps and bursts on x."""
+    rng = np.random.default_rng(seed)
+    n = round(duration_s * FS_HZ)
+    acc = rng.normal(0.0, NOISE_SD, size=(k, n, 3)) + np.array([0.0, 0.0, 9.81])
+    for j in range(k):
+        for _ in range(4):
+            start = int(rng.integers(0, n - 100))
+            acc[j, start : start + int(rng.integers(20, 6000)), 0] += rng.uniform(0.01, 1.0)
+    return T0_NS + STEP_NS * np.arange(n, dtype=np.int64), acc.astype(np.float32)
+
+
+def state(det: StaLta) -> tuple:
+    trig = det.trigger
+    return (
+        det.mean.tobytes() if det.mean is not None else None,
+        det.sta,
+        det.lta,
+        det.seen,
+        None if trig is None else (trig.on_ns, trig.peak_ratio),
+    )
+
+
+@pytest.mark.parametrize("batch_samples", [detector_module.BATCH_SAMPLES, 500])
+def test_process_many_is_process_chunk_by_chunk_bit_for_bit(batch_samples, monkeypatch):
+    # 24 phones (a third with a noise window), chunks of irregular lengths, 60 s with bursts
+    # longer than max_trigger_s: triggers on, off, cut, and chunks that trigger mid-way;
+    # with 500 samples per vectorised step the phones are stacked a few at a time
+    monkeypatch.setattr(detector_module, "BATCH_SAMPLES", batch_samples)
+    k = 24
+    t, acc = bursty_records(k, 60.0, seed=11)
+    one = [detector(max_trigger_s=15.0) for _ in range(k)]
+    many = [detector(max_trigger_s=15.0) for _ in range(k)]
+    for j in range(0, k, 3):
+        for det in (one[j], many[j]):
+            det.set_noise(np.array([0.0, 0.0, 9.81]), np.full(3, NOISE_SD))
+    rng = np.random.default_rng(12)
+    edges = np.unique(np.r_[0, rng.integers(1, t.size, size=150), t.size])
+    n_triggers = 0
+    for a, b in itertools.pairwise(edges):
+        expected = [det.process(t[a:b], acc[j, a:b]) for j, det in enumerate(one)]
+        got = process_many([(det, t[a:b], acc[j, a:b]) for j, det in enumerate(many)])
+        for j in range(k):
+            assert [(x.on_ns, x.off_ns, x.peak_ratio) for x in got[j]] == [
+                (x.on_ns, x.off_ns, x.peak_ratio) for x in expected[j]
+            ], (a, j)
+            assert state(many[j]) == state(one[j]), (a, j)
+        n_triggers += sum(len(x) for x in expected)
+    assert n_triggers > 3 * k  # the bursts did trigger (the comparison is not of empty lists)
+
+
+def test_process_many_takes_one_chunk_per_detector():
+    det = detector()
+    t, acc = record(2.0)
+    with pytest.raises(ValueError, match="one chunk per detector"):
+        process_many([(det, t[:200], acc[:200]), (det, t[200:], acc[200:])])
+
+
+def test_a_detection_batch_gives_the_streams_their_one_chunk_at_a_time_triggers():
+    # two phones' 0.5-s chunks, out of order, several per batch, with a gap given up
+    t, acc = bursty_records(2, 40.0, seed=13)
+    acc[:, 4000:5000, 0] += 0.3  # a 5-s step 20 s in, on both: one trigger each at least
+    frames = [
+        [
+            Frame(FrameKind.CHUNK, f"b17-f1-p0{j}", s, t[i : i + 100], acc[j, i : i + 100])
+            for s, i in enumerate(range(0, t.size, 100))
+        ]
+        for j in range(2)
+    ]
+    # seqs arrive swapped in pairs (1, 0, 3, 2, 5, 4, ...), a batch per four
+    order = np.arange(len(frames[0]) // 4 * 4).reshape(-1, 4)
+    alone, batched = [stream(), stream()], [stream(), stream()]
+    for s in alone + batched:
+        s.set_noise((np.array([0.0, 0.0, 9.81]), np.full(3, NOISE_SD)))
+    batch = DetectionBatch()
+    for block in order:
+        for seq in block[[1, 0, 3, 2]]:
+            if seq == 9:  # never arrives: the reorder bound gives the gap up
+                continue
+            for j in range(2):
+                ran_now, late_now = alone[j].add(frames[j][seq], 0.0)
+                ran_later, late_later = batched[j].add(frames[j][seq], 0.0, batch)
+                assert ran_later == ran_now and late_later == late_now
+        batch.run()
+        assert len(batch) == 0
+        for j in range(2):
+            assert [(x.on_ns, x.off_ns, x.peak_ratio) for x in batched[j].triggers] == [
+                (x.on_ns, x.off_ns, x.peak_ratio) for x in alone[j].triggers
+            ]
+            assert batched[j].latest_ns == alone[j].latest_ns
+            assert state(batched[j].detector) == state(alone[j].detector)
+    assert sum(len(s.triggers) for s in alone) >= 2
+    assert [(s.skipped_seqs, s.late_chunks) for s in batched] == [
+        (s.skipped_seqs, s.late_chunks) for s in alone
+    ]
+    assert alone[0].skipped_seqs >= 1  # seq 9 was given up
+
+
+def test_a_stream_cut_anywhere_gives_the_same_result_bit_for_bit():
+    # the workers run a device's queued chunks as one piece: it must not matter
+    t, acc = bursty_records(6, 60.0, seed=15)
+    rng = np.random.default_rng(16)
+    n_triggers = 0
+    for j in range(acc.shape[0]):
+        whole, cut = detector(max_trigger_s=15.0), detector(max_trigger_s=15.0)
+        expected = [(x.on_ns, x.off_ns, x.peak_ratio) for x in whole.process(t, acc[j])]
+        edges = np.unique(np.r_[0, rng.integers(1, t.size, size=80), t.size])
+        got = []
+        for a, b in itertools.pairwise(edges):
+            for trig in cut.process(t[a:b], acc[j, a:b]):
+                if all(trig is not seen for seen in got):
+                    got.append(trig)
+        assert [(x.on_ns, x.off_ns, x.peak_ratio) for x in got] == expected
+        assert state(cut) == state(whole)
+        n_triggers += len(expected)
+    assert n_triggers >= 2  # the bursts triggered (the comparison is not of empty lists)
+
+
+def reference_sta_lta(t, acc, *, fs_hz, sta_s, lta_s, on, off, max_trigger_s, noise_sd=None):
+    """The module docstring's trigger sample by sample, in plain Python (the reference).
+
+    Returns ``[(on_ns, off_ns or None, peak_ratio)]``.
+    """
+    a_sta, a_lta = 1.0 / (sta_s * fs_hz), 1.0 / (lta_s * fs_hz)
+    warmup = math.ceil(lta_s * fs_hz)
+    x = np.asarray(acc, dtype=float)
+    floor = 1e-12 if noise_sd is None else max(3 * noise_sd**2, 1e-12)
+    mean = np.array([0.0, 0.0, 9.81]) if noise_sd is not None else x[0].copy()
+    sta = lta = 0.0 if noise_sd is None else floor
+    seen, trig, out = 0, None, []
+    for i in range(t.size):
+        cf = float(np.sum((x[i] - mean) ** 2))
+        sta += a_sta * (cf - sta)
+        seen += 1
+        if trig is None:
+            lta += a_lta * (cf - lta)
+            mean = mean + a_lta * (x[i] - mean)
+            ratio = sta / max(lta, floor)
+            if (noise_sd is not None or seen >= warmup) and ratio >= on:
+                trig = [int(t[i]), None, ratio]
+                out.append(trig)
+            continue
+        ratio = sta / max(lta, floor)
+        trig[2] = max(trig[2], ratio)
+        too_long = t[i] - trig[0] > max_trigger_s * 1e9
+        if ratio < off or too_long:
+            trig[1] = int(t[i])
+            trig = None
+            if too_long:
+                mean, lta = x[i].copy(), max(sta, floor)
+                sta = lta
+    return [tuple(x) for x in out]
+
+
+@pytest.mark.parametrize("with_noise", [False, True])
+def test_the_detector_is_the_sample_by_sample_reference(with_noise):
+    t, acc = bursty_records(4, 60.0, seed=17)
+    params = dict(sta_s=1.0, lta_s=10.0, trigger_ratio=4.0, detrigger_ratio=1.5)
+    n_triggers = 0
+    for j in range(acc.shape[0]):
+        det = detector(max_trigger_s=15.0, **params)
+        if with_noise:
+            det.set_noise(np.array([0.0, 0.0, 9.81]), np.full(3, NOISE_SD))
+        got = []
+        for i in range(0, t.size, 200):
+            for trig in det.process(t[i : i + 200], acc[j, i : i + 200]):
+                if all(trig is not seen for seen in got):
+                    got.append(trig)
+        expected = reference_sta_lta(
+            t,
+            acc[j],
+            fs_hz=FS_HZ,
+            sta_s=1.0,
+            lta_s=10.0,
+            on=4.0,
+            off=1.5,
+            max_trigger_s=15.0,
+            noise_sd=NOISE_SD if with_noise else None,
+        )
+        assert [(x.on_ns, x.off_ns) for x in got] == [(on, off_ns) for on, off_ns, _ in expected]
+        assert [x.peak_ratio for x in got] == pytest.approx([p for _, _, p in expected], rel=1e-9)
+        n_triggers += len(expected)
+    assert n_triggers >= acc.shape[0]

@@ -15,6 +15,8 @@
   TCP proxy in front of the shared server is stopped; SQLite: another
   connection holds the write lock): ingest answers 503 with a JSON detail and
   stores nothing, and the sender's retry after the outage stores every chunk once.
+  The HTTP sender waits out 503s (``Retry-After`` and a doubling backoff) within
+  its retry budget, against a real HTTP server that answers 503 twice.
 - C4: the service's zenoh peer is closed and opened again on its endpoint
   while a phone publishes; the replay client's confirm-and-resend
   (:func:`clients.replay._confirm_all`) gets every chunk stored, none twice.
@@ -27,6 +29,7 @@ a 2-core machine: C1 on PostgreSQL (the deployment's database), C2 on SQLite
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import random
 import signal
@@ -59,8 +62,8 @@ from service.demo import free_port
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.store.models import Assessment, Chunk, Event
-from service.transport import DeviceRef, Ingestor
-from service.transport.http import HttpSender
+from service.transport import DeliveryError, DeviceRef, Ingestor
+from service.transport.http import HttpSender, backoff_s
 from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
 from service.workers import Workers
 from service.workers.assessment import load_reading
@@ -373,6 +376,104 @@ def test_ingest_answers_503_while_the_database_is_unreachable(db, db_backend, se
         if proxy is not None:
             engine.dispose()
             proxy.close()
+
+
+class Flaky:
+    """A real HTTP server on loopback: 503 (with ``Retry-After`` from ``retry_after``)
+    for the first ``failures`` POSTs, then 200 with the chunks of the body accepted."""
+
+    def __init__(self, failures: int, retry_after: list[str | None]) -> None:
+        import http.server
+
+        flaky = self
+        self.bodies: list[bytes] = []
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self) -> None:
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                flaky.bodies.append(body)
+                k = len(flaky.bodies) - 1
+                if k < failures:
+                    doc, status = {"detail": "database down", "code": "unavailable"}, 503
+                    extra = retry_after[min(k, len(retry_after) - 1)]
+                else:
+                    seqs = [f.seq for f in wire.decode_frames(body)]
+                    doc, status, extra = {"accepted": seqs, "duplicate": []}, 200, None
+                data = json.dumps(doc).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                if extra is not None:
+                    self.send_header("Retry-After", extra)
+                self.end_headers()
+                self.wfile.write(data)
+
+            def log_message(self, *args) -> None:  # quiet
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+class FakeTime:
+    """``sleep`` and ``clock`` for the sender: sleeping moves the clock, nobody waits."""
+
+    def __init__(self) -> None:
+        self.now, self.waits = 0.0, []
+
+    def sleep(self, seconds: float) -> None:
+        self.waits.append(seconds)
+        self.now += seconds
+
+    def clock(self) -> float:
+        return self.now
+
+
+def test_the_http_sender_waits_out_503s_with_retry_after_and_backoff():
+    device = DeviceRef("b17-f1-p01", "b17", 1, "token")
+    frames = [make_frame("b17-f1-p01", s) for s in range(3)]
+    server, fake = Flaky(2, ["2", None]), FakeTime()
+    try:
+        sender = HttpSender(server.url, sleep=fake.sleep, clock=fake.clock)
+        sender.send_chunks(device, frames)
+        sender.close()
+    finally:
+        server.close()
+    # Retry-After 2 s is above the first backoff (0.5 s); without it the doubled 1 s
+    assert fake.waits == [2.0, 1.0]
+    assert len(server.bodies) == 3 and len(set(server.bodies)) == 1  # the same request again
+    assert sender.confirm(device, {0, 1, 2}) == set()
+
+
+def test_the_http_sender_gives_up_at_its_retry_budget():
+    device = DeviceRef("b17-f1-p01", "b17", 1, "token")
+    server, fake = Flaky(100, ["10"]), FakeTime()
+    try:
+        sender = HttpSender(server.url, retry_budget_s=25.0, sleep=fake.sleep, clock=fake.clock)
+        with pytest.raises(DeliveryError, match=r"HTTP 503 \(unavailable: database down\)"):
+            sender.send_chunks(device, [make_frame("b17-f1-p01", 0)])
+        sender.close()
+    finally:
+        server.close()
+    assert fake.waits == [10.0, 10.0]  # a third wait would end past 25 s
+    assert len(server.bodies) == 3
+    # no server at all: connection errors back off too (0.5 s, 1 s, then 2 s would pass 3 s)
+    fake = FakeTime()
+    sender = HttpSender(
+        f"http://127.0.0.1:{free_port()}", retry_budget_s=3.0, sleep=fake.sleep, clock=fake.clock
+    )
+    with pytest.raises(DeliveryError, match="3 attempt"):
+        sender.send_chunks(device, [make_frame("b17-f1-p01", 0)])
+    sender.close()
+    assert fake.waits == [0.5, 1.0]
+    assert [backoff_s(k) for k in range(7)] == [0.5, 1.0, 2.0, 4.0, 8.0, 15.0, 15.0]
+    assert backoff_s(0, retry_after_s=120.0) == 15.0  # a Retry-After is bounded too
 
 
 # --------------------------------------------------------------------------- C4

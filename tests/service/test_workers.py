@@ -259,3 +259,52 @@ def test_a_bad_token_on_the_memory_transport_stores_nothing(rig):
     with session_scope(rig.sessions) as session:
         assert repository.stored_seqs(session, "b17-f0-p00") == []
     assert rig.workers.counts["chunks"] == 0
+
+
+def test_devices_new_to_the_workers_get_their_latest_stored_noise_window(rig):
+    # noise windows stored before the workers hear of the devices (e.g. before a restart):
+    # read for all the burst's new devices in one query, the latest window of each
+    from datetime import UTC, datetime
+
+    noise_sd = {"b17-f0-p00": (0.01, 0.05), "b17-f1-p01": (0.02,), "b17-f2-p02": ()}
+    chunks = {}
+    with session_scope(rig.sessions) as session:
+        for device_id, sds in noise_sd.items():
+            floor = int(device_id.split("-f")[1][0])
+            _, rig.tokens[device_id], _ = repository.register_device(
+                session, device_doc(device_id, floor)
+            )
+            for k, sd in enumerate(sds):  # the later window wins
+                acc = np.random.default_rng(k).normal(0.0, sd, size=(400, 3))
+                frame = wire.Frame(
+                    wire.FrameKind.NOISE, device_id, 0, T0_NS + STEP_NS * np.arange(400), acc
+                )
+                when = datetime(2026, 1, 1, 0, k, tzinfo=UTC)
+                repository.store_noise(session, device_id, frame, received_at=when)
+            quiet = np.random.default_rng(9).normal(0.0, 0.01, size=(200, 3))
+            chunks[device_id] = wire.Frame(
+                wire.FrameKind.CHUNK, device_id, 0, T0_NS + STEP_NS * np.arange(200), quiet
+            )
+        stats = repository.latest_noise_stats(session, list(noise_sd))
+        for device_id in noise_sd:
+            profile = repository.latest_noise_profile(session, device_id)
+            if profile is None:
+                assert device_id not in stats
+            else:
+                assert stats[device_id][1] == (
+                    profile.std_x_m_s2,
+                    profile.std_y_m_s2,
+                    profile.std_z_m_s2,
+                )
+    assert stats["b17-f0-p00"][1][0] == pytest.approx(0.05, rel=0.2)
+    for device_id, frame in chunks.items():
+        rig.publish(device_id, int(device_id.split("-f")[1][0]), "chunk", frame)
+    rig.workers.tick()
+    streams = rig.workers.buildings["b17"].devices
+    for device_id, sds in noise_sd.items():
+        energy = streams[device_id].detector.noise_energy
+        if not sds:
+            assert energy is None  # warms up on its own data
+        else:
+            std = np.array(stats[device_id][1])
+            assert energy == pytest.approx(float(np.sum(std**2)))

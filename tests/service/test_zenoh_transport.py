@@ -9,14 +9,16 @@ queryable answers only the device's own token.
 from __future__ import annotations
 
 import json
+import logging
 import time
 
 import pytest
+from sqlalchemy.exc import OperationalError
 
 from service import wire
 from service.demo import free_port
 from service.store import repository
-from service.store.db import session_scope
+from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.transport import DeliveryError, DeviceRef, Ingestor, device_key
 from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
 from tests.service.helpers import BUILDING, device_doc, make_frame
@@ -129,3 +131,88 @@ def test_the_service_config_is_the_file_then_explicit_settings(tmp_path):
     default = service_zenoh_config(Settings())
     assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(default.get_json("mode")) == "peer"
+
+
+def test_a_rotated_token_and_a_moved_device_are_seen_past_the_device_cache(loopback):
+    # the ingestor keeps device objects by token hash between batches: a re-registration
+    # (new token, new floor) must reach it at the next message
+    phone, tokens, heard, sessions = loopback
+    old = DeviceRef("b17-f1-p01", "b17", 1, tokens["b17-f1-p01"])
+    phone.send_chunks(old, [make_frame("b17-f1-p01", 0)])
+    assert wait_for(lambda: stored(sessions, "b17-f1-p01") == [0])  # cached now
+    with session_scope(sessions) as session:
+        _, new_token, created = repository.register_device(session, device_doc("b17-f1-p01", 3))
+    assert not created
+    old_token_old_key = old
+    new_token_old_key = DeviceRef("b17-f1-p01", "b17", 1, new_token)
+    moved = DeviceRef("b17-f1-p01", "b17", 3, new_token)
+    phone.send_chunks(old_token_old_key, [make_frame("b17-f1-p01", 1)])
+    phone.send_chunks(new_token_old_key, [make_frame("b17-f1-p01", 2)])
+    phone.send_chunks(moved, [make_frame("b17-f1-p01", 3)])
+    assert wait_for(lambda: stored(sessions, "b17-f1-p01") == [0, 3])
+
+    def refusals() -> list[str]:  # refused before the frame is read: no seq
+        return sorted(r["code"] for r in phone.status(moved)["rejected"])
+
+    # three publishers (three keys): wait until both refusals are in
+    assert wait_for(lambda: len(refusals()) == 2)
+    assert refusals() == ["invalid_token", "key_mismatch"]
+    assert [f.seq for f in heard] == [0, 3]
+    with pytest.raises(DeliveryError, match="invalid_token"):
+        phone.status(old)
+    with pytest.raises(DeliveryError, match="key_mismatch"):
+        phone.status(new_token_old_key)
+
+
+def dead_database() -> tuple:
+    """Sessions on a PostgreSQL port nobody listens on: every query fails to connect
+    (``OperationalError``), as when the database is down."""
+    engine = make_engine(f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/test")
+    return engine, make_sessionmaker(engine)
+
+
+def test_the_database_down_is_unavailable_to_the_sender_not_an_ingest_bug(
+    loopback, settings, sessions, monkeypatch, caplog
+):
+    _, tokens, _, _ = loopback
+    device = DeviceRef("b17-f1-p01", "b17", 1, tokens["b17-f1-p01"])
+    key = device_key("b17", 1, "b17-f1-p01", "chunk")
+    heard_here = []
+    ingestor = Ingestor(sessions, settings, lambda d, frames: heard_here.extend(frames))
+
+    def down(*args, **kwargs):
+        raise OperationalError("INSERT", {}, ConnectionRefusedError("the database is down"))
+
+    # the commit fails: the checked chunk is unavailable, the bad token stays invalid_token
+    monkeypatch.setattr(repository, "store_chunks_of_devices", down)
+    messages = [
+        (key, wire.encode_frame(make_frame("b17-f1-p01", 0)), device.token),
+        (key, wire.encode_frame(make_frame("b17-f1-p01", 1)), "forged-token"),
+    ]
+    with caplog.at_level(logging.WARNING):
+        outcomes = ingestor.handle_many(messages)
+    assert [o.error.code for o in outcomes] == ["unavailable", "invalid_token"]
+    assert "database is unavailable" in outcomes[0].error.detail
+    assert not any(r.exc_info for r in caplog.records)  # refusals, not tracebacks
+    assert ingestor.counts["unavailable"] == 1 and heard_here == []
+    assert stored(sessions, "b17-f1-p01") == []
+    monkeypatch.undo()
+    assert ingestor.handle(*messages[0]).accepted == [0]  # the sender's retry is stored
+    assert [f.seq for f in heard_here] == [0]
+
+    # no connection at all: ingest and the status queryable answer unavailable
+    engine, dead = dead_database()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = zenoh_config(listen=[endpoint], connect=[], multicast_scouting=False)
+    service = ZenohTransport(Ingestor(dead, settings), config)
+    service.start()
+    phone_of_dead = ZenohSender([endpoint])
+    try:
+        outcome = service.ingestor.handle(key, messages[0][1], device.token)
+        assert outcome.error is not None and outcome.error.code == "unavailable"
+        with pytest.raises(DeliveryError, match=r"status refused \(unavailable\)"):
+            phone_of_dead.status(device)
+    finally:
+        phone_of_dead.close()
+        service.close()
+        engine.dispose()
