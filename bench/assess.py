@@ -729,8 +729,8 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
             "",
             "| implementation | local cost | s |",
             "|---|---|---|",
-            f'| `pipeline.sync.dtw(method="mdtw")` (numpy) | MDTW | {dtw_t["mdtw_s"]:.2f} |',
-            f'| `pipeline.sync.dtw(method="dtw")` (numpy) | abs diff | {dtw_t["dtw_s"]:.2f} |',
+            f'| `pipeline.sync.dtw(method="mdtw")` (numba) | MDTW | {dtw_t["mdtw_s"]:.2f} |',
+            f'| `pipeline.sync.dtw(method="dtw")` (numba) | abs diff | {dtw_t["dtw_s"]:.2f} |',
             f"| `dtaidistance.dtw.warping_path(use_c=True)` {mach['dtaidistance']} | squared "
             f"diff | {dtw_t['dtaidistance_s']:.3f} |",
             "",

@@ -147,7 +147,7 @@ def markdown(rows: list[dict], dtw: dict, mach: str) -> str:
         "and the assessment in one SQLite transaction.",
         "",
         f"Banded DTW on two 12,000-sample records of the 4-story building, band "
-        f"|i - j| <= 200, best of 3: MDTW (`pipeline.sync.dtw`, numpy) {dtw['mdtw_s']:.3f} s, "
+        f"|i - j| <= 200, best of 3: MDTW (`pipeline.sync.dtw`, numba) {dtw['mdtw_s']:.3f} s, "
         f"plain DTW {dtw['dtw_s']:.3f} s, dtaidistance C `warping_path` "
         f"{dtw['dtaidistance_s']:.3f} s: MDTW / dtaidistance = **{ratio:.1f}x** "
         "(target <= 2x).",

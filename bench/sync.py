@@ -184,7 +184,7 @@ def main(argv=None) -> None:
         lines.append(f"| {key} | {np.mean(r['rmse']):.4f} | {np.mean(r['timing']):.2f} |")
     lines += [
         "",
-        "## Time of one banded DTW, two 12,000-sample records, w = 200 (pure numpy)",
+        "## Time of one banded DTW, two 12,000-sample records, w = 200 (numba-compiled)",
         "",
         "| method | " + " | ".join(m.upper() for m in METHODS) + " |",
         "|---|" + "---|" * len(METHODS),

@@ -71,12 +71,9 @@ __all__ = [
 DTW_METHODS = ("dtw", "ddtw", "adtw", "mdtw")
 """Local costs ``dtw`` accepts by name (seed §5.2.2)."""
 
-# Rows of the banded cost evaluated at once: big enough to vectorise, small
-# enough that the block (rows x band width floats) stays a few MB.
+# Rows of a callable local cost evaluated at once: big enough to vectorise,
+# small enough that the block (rows x band width floats) stays a few MB.
 _DTW_BLOCK_ROWS = 256
-
-# Back-pointer codes of the dynamic programme.
-_DIAG, _UP, _LEFT = 0, 1, 2
 
 
 # --------------------------------------------------------------------------
@@ -613,67 +610,40 @@ LocalCost = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 class _Cost:
-    """Local cost of a named method, normalised over the band (see ``dtw``)."""
+    """Local cost of a named method, normalised over the band (see ``dtw``).
+
+    ``args`` is what the kernels take: (code, x, y, dx, dy, mean E, mean D,
+    cost of a cell with an absent sample).
+    """
 
     def __init__(self, x: np.ndarray, y: np.ndarray, method: str, lo: np.ndarray, hi: np.ndarray):
-        self.method = method
-        self.x, self.y = x, y
-        self.dx, self.dy = keogh_derivative(x), keogh_derivative(y)
-        self.scale_e = self.scale_d = 1.0
-        self.missing = 0.0
-        sums = np.zeros(4)  # count, sum E, sum D, sum E*D over valid band cells
-        for i, j, inside in _band_blocks(lo, hi, self.y.size):
-            e, d = self._raw(i, j)
-            ok = inside & np.isfinite(e) & np.isfinite(d)
-            e, d = e[ok], d[ok]
-            sums += (e.size, e.sum(), d.sum(), (e * d).sum())
-        count = sums[0]
+        from pipeline import _dtw_kernels as kernels  # numba, loaded on first use
+
+        code = DTW_METHODS.index(method)
+        dx, dy = keogh_derivative(x), keogh_derivative(y)
+        count, sum_e, sum_d, sum_ed = kernels.band_sums(code, x, y, dx, dy, lo, hi)
         if count == 0:
             raise ValueError("The two records share no valid samples inside the band.")
         # Mean over the band: the cells a path can visit. A mean, not a max, so a
         # single spike (a knock, a catch-up burst) cannot shrink every other cell.
-        mean_e, mean_d, mean_ed = sums[1] / count, sums[2] / count, sums[3] / count
+        mean_e, mean_d, mean_ed = sum_e / count, sum_d / count, sum_ed / count
         tiny = np.finfo(float).tiny
-        self.scale_e = 1.0 / max(mean_e, tiny)
-        self.scale_d = 1.0 / max(mean_d, tiny)
-        self.missing = {
+        norm_e, norm_d = max(mean_e, tiny), max(mean_d, tiny)
+        missing = {
             "dtw": 1.0 if mean_e > 0 else 0.0,
             "ddtw": 1.0 if mean_d > 0 else 0.0,
             "adtw": float(mean_e > 0) + float(mean_d > 0),
-            "mdtw": mean_ed * self.scale_e * self.scale_d,
+            "mdtw": mean_ed / norm_e / norm_d,
         }[method]
-
-    def _raw(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        e = np.abs(self.x[i] - self.y[j])
-        if self.method == "dtw":
-            return e, np.zeros_like(e)
-        d = (self.dx[i] - self.dy[j]) ** 2
-        if self.method == "ddtw":
-            return np.zeros_like(d), d
-        return e, d
-
-    def __call__(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        e, d = self._raw(i, j)
-        e, d = e * self.scale_e, d * self.scale_d
-        if self.method == "dtw":
-            c = e
-        elif self.method == "ddtw":
-            c = d
-        elif self.method == "adtw":
-            c = e + d
-        else:
-            c = e * d
-        # A pair with an absent sample costs what an average cell does: no free
-        # "highway" along a gap, no penalty that would push the path around it.
-        return np.where(np.isfinite(c), c, self.missing)
+        self.args = (code, x, y, dx, dy, norm_e, norm_d, missing)
 
 
-def _band_blocks(lo: np.ndarray, hi: np.ndarray, m: int, start: int = 0):
+def _band_blocks(lo: np.ndarray, hi: np.ndarray, m: int):
     """Yield (i (r,1), j (r,W), inside (r,W)) for blocks of rows of the band."""
     n = lo.size
     width = int(np.max(hi - lo)) + 1
     cols = np.arange(width)
-    for i0 in range(start, n, _DTW_BLOCK_ROWS):
+    for i0 in range(0, n, _DTW_BLOCK_ROWS):
         i1 = min(n, i0 + _DTW_BLOCK_ROWS)
         rows = np.arange(i0, i1)[:, None]
         j = lo[i0:i1, None] + cols
@@ -692,7 +662,7 @@ def dtw(
 
     The dynamic programme D[i, j] = c[i, j] + min(D[i-1, j-1], D[i-1, j],
     D[i, j-1]) runs inside a Sakoe-Chiba band of half-width ``window_samples``
-    (``sakoe_chiba_band``; None: no band) and only ever holds one row of D and
+    (``sakoe_chiba_band``; None: no band) and only ever holds two rows of D and
     the band of int8 back-pointers: memory O(n w), never an n x m array.
 
     Local costs (``method``):
@@ -715,77 +685,44 @@ def dtw(
     cell), it only makes their costs comparable. A cell with an absent (NaN)
     sample costs the band mean of the method's cost.
 
-    Each row is solved vectorised: with a_k = min(D[i-1, k-1], D[i-1, k]) and
-    C the cumulative cost of the row, unrolling the left moves gives
-    D[i, j] = C_j + min_{k <= j}(a_k - C_{k-1}), a ``minimum.accumulate``.
-    Ties prefer the diagonal, then the vertical step. Round-off in the
-    accumulated sums only matters in near-ties; the reported ``cost`` is
-    re-summed along the final path.
+    The programme is compiled (numba, ``pipeline._dtw_kernels``): a loop
+    over the band's cells that numpy can only express with a Python loop per
+    row. The first call in a process loads numba and the kernels from its
+    on-disk cache (compiles them if there is none). A named method's cost
+    is computed cell by cell from the records inside that loop, so no cost
+    matrix is ever stored; a callable is evaluated on blocks of
+    ``_DTW_BLOCK_ROWS`` rows. D is summed in the recurrence's own order (no
+    rearranged prefix sums), so given the same cell costs it is the textbook
+    full-matrix programme's to the last bit and exact ties are broken as
+    there: the diagonal first, then the vertical step.
     """
-    x = _as_record(reference, "reference", min_len=3)
-    y = _as_record(record, "record", min_len=3)
+    from pipeline import _dtw_kernels as kernels  # numba, loaded on first use
+
+    x = np.ascontiguousarray(_as_record(reference, "reference", min_len=3))
+    y = np.ascontiguousarray(_as_record(record, "record", min_len=3))
     n, m = x.size, y.size
     lo, hi = sakoe_chiba_band(n, m, window_samples)
-    if callable(method):
-        cost_fn: LocalCost = method
-    elif method in DTW_METHODS:
-        cost_fn = _Cost(x, y, method, lo, hi)
-    else:
-        raise ValueError(f"method must be one of {DTW_METHODS} or a callable, got {method!r}.")
-
     width_max = int(np.max(hi - lo)) + 1
     pointers = np.empty((n, width_max), dtype=np.int8)
-    prev = None
-    for rows, j, inside in _band_blocks(lo, hi, m):
-        block = np.asarray(cost_fn(rows, j), dtype=float)
-        if block.shape != j.shape or not np.all(np.isfinite(block[inside]) & (block[inside] >= 0)):
-            raise ValueError("The local cost must return finite values >= 0 for every cell.")
-        for r in range(rows.shape[0]):
-            i = int(rows[r, 0])
-            width = int(hi[i] - lo[i]) + 1
-            c = block[r, :width]
-            cum = np.cumsum(c)
-            if prev is None:  # row 0: only left moves from (0, 0)
-                row = cum
-                ptr = np.full(width, _LEFT, dtype=np.int8)
-            else:
-                # Previous row laid on this row's columns lo[i]-1 .. hi[i].
-                p = np.full(width + 1, np.inf)
-                offset = int(lo[i]) - 1 - int(lo[i - 1])
-                first = max(0, -offset)
-                src0 = offset + first
-                src1 = min(prev.size, offset + width + 1)
-                if src1 > src0:
-                    p[first : first + src1 - src0] = prev[src0:src1]
-                diag, up = p[:-1], p[1:]
-                a = np.minimum(diag, up)
-                shifted = np.concatenate(([0.0], cum[:-1]))
-                row = cum + np.minimum.accumulate(a - shifted)
-                ptr = np.where(up < diag, _UP, _DIAG).astype(np.int8)
-                left = np.zeros(width, dtype=bool)
-                left[1:] = row[:-1] < a[1:]
-                ptr[left] = _LEFT
-            pointers[i, :width] = ptr
-            prev = row
-
-    ii = np.empty(n + m, dtype=np.intp)
-    jj = np.empty(n + m, dtype=np.intp)
-    i, jc, k = n - 1, m - 1, 0
-    while True:
-        ii[k], jj[k] = i, jc
-        k += 1
-        if i == 0 and jc == 0:
-            break
-        step = pointers[i, jc - lo[i]]
-        if step == _DIAG:
-            i, jc = i - 1, jc - 1
-        elif step == _UP:
-            i -= 1
-        else:
-            jc -= 1
-    ii, jj = ii[:k][::-1].copy(), jj[:k][::-1].copy()
-    cost = float(np.sum(cost_fn(ii, jj)))
-    return WarpingPath(ii, jj, cost, n, m)
+    acc = np.empty((2, width_max))
+    if callable(method):
+        given_args = (kernels.GIVEN, x, y, x, y, 1.0, 1.0, 0.0)
+        for rows, j, inside in _band_blocks(lo, hi, m):
+            block = np.ascontiguousarray(method(rows, j), dtype=float)
+            if block.shape != j.shape or not np.all(
+                np.isfinite(block[inside]) & (block[inside] >= 0)
+            ):
+                raise ValueError("The local cost must return finite values >= 0 for every cell.")
+            kernels.fill_band(given_args, block, lo, hi, int(rows[0, 0]), int(rows[-1, 0]) + 1, acc,
+                       pointers)  # fmt: skip
+        ii, jj = kernels.backtrack(pointers, lo, n, m)
+        return WarpingPath(ii, jj, float(np.sum(method(ii, jj))), n, m)
+    if method not in DTW_METHODS:
+        raise ValueError(f"method must be one of {DTW_METHODS} or a callable, got {method!r}.")
+    cost = _Cost(x, y, method, lo, hi)
+    kernels.fill_band(cost.args, kernels.NO_BLOCK, lo, hi, 0, n, acc, pointers)
+    ii, jj = kernels.backtrack(pointers, lo, n, m)
+    return WarpingPath(ii, jj, float(kernels.path_cost(cost.args, ii, jj)), n, m)
 
 
 def warp_to(reference: np.ndarray, record: np.ndarray, path: WarpingPath) -> np.ndarray:

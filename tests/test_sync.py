@@ -1,12 +1,14 @@
 """Tests of step 2, synchronisation (pipeline/sync.py, seed §5.2.2)."""
 
+import logging
 import tracemalloc
 
 import numpy as np
 import pytest
+from numba.core import caching
 from scipy import signal
 
-from pipeline import sync
+from pipeline import _dtw_kernels, sync
 
 # --------------------------------------------------------------------------
 # Helpers: smooth random signals and an independent O(n m) DTW reference
@@ -184,6 +186,27 @@ def test_warp_to_ignores_absent_samples():
     assert np.isnan(out[2]) and np.allclose(np.delete(out, 2), np.delete(x, 2))
     many = sync.WarpingPath(np.array([0, 1, 1, 1, 2]), np.array([0, 1, 2, 3, 4]), 0.0, 3, 5)
     np.testing.assert_allclose(sync.warp_to(x[:3], y[:5], many), [0.0, 2.0, 4.0])
+
+
+def test_kernels_compile_uncached_with_one_warning_when_no_cache_dir_is_writable(
+    monkeypatch, caplog
+):
+    # numba raises RuntimeError when neither the package's __pycache__ nor the
+    # user's cache directory is writable (a read-only image): no locator is left.
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+    monkeypatch.setattr(_dtw_kernels, "UNCACHED", [])
+
+    def twice(v):
+        return 2.0 * v
+
+    def thrice(v):
+        return 3.0 * v
+
+    with caplog.at_level(logging.WARNING, logger="pipeline._dtw_kernels"):
+        f, g = _dtw_kernels._compiled(twice), _dtw_kernels._compiled(thrice)
+    assert (f(1.5), g(1.5)) == (3.0, 4.5)
+    assert _dtw_kernels.UNCACHED == ["twice", "thrice"]
+    assert len(caplog.records) == 1 and "not cached" in caplog.text
 
 
 def test_dtw_tolerates_gaps_without_detouring():
