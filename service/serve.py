@@ -24,6 +24,7 @@ that on SIGINT or SIGTERM and returns 0.
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing
 import signal
@@ -190,6 +191,12 @@ def run_until_signalled(service, describe, *, announce=print, prog: str) -> int:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         service.start()
+        # What start-up built (torch, the model, the app, the zenoh session) lives as long
+        # as the process: moved out of the collector's generations, it is no longer
+        # rescanned by every full collection, which cost 100-150 ms each under ingest
+        # load (bench.ingest zenoh 1000x10, quiet machine: 5,876 chunks/s without,
+        # 6,376-8,518 in three runs with).
+        gc.freeze()
         announce(f"{prog}: {describe()}")
         while not stop.wait(0.5):
             pass
