@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.assess import machine
-from bench.paths import REPO, RESULTS_DIR
+from bench.paths import REPO, RESULTS_DIR, save_run
 
 FS_HZ = 200.0
 CHUNK_S = 1.0
@@ -709,16 +709,6 @@ def verdict(run_doc: dict) -> str:
     return f"{'met' if ok else 'missed'} ({want})"
 
 
-def save(run_doc: dict, out_dir: Path) -> None:
-    """Merge one run into ``ingest.json`` (by label) and rewrite ``ingest.md``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "ingest.json"
-    runs = json.loads(path.read_text()) if path.is_file() else {}
-    runs[run_doc["label"]] = run_doc
-    path.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
-    (out_dir / "ingest.md").write_text(markdown(runs), encoding="utf-8")
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phones", type=int, required=True)
@@ -748,7 +738,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     doc = run(args)
     if not args.no_save:
-        save(doc, args.out_dir)
+        save_run(args.out_dir, "ingest", doc, markdown)
     print(json.dumps({k: doc[k] for k in ("rss_kib_steps", "rss_kib_end")}))
     print(f"serve RSS growth: {doc['rss_mib_per_1000_phones']:.1f} MiB per 1000 phones")
     print(doc["last_line"])

@@ -53,7 +53,6 @@ Run: ``.venv/bin/python -m bench.soak --phones 1000 --minutes 30``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import secrets
@@ -81,7 +80,7 @@ from bench.ingest import (
     serve,
     stored_keys,
 )
-from bench.paths import RESULTS_DIR
+from bench.paths import RESULTS_DIR, save_run
 
 POLL_S = 0.1
 """Interval of the store poll that finds commit times over zenoh, s (the latency resolution)."""
@@ -553,16 +552,6 @@ def markdown(runs: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def save(run_doc: dict, out_dir: Path) -> None:
-    """Merge one run into ``soak.json`` (by label) and rewrite ``soak.md``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "soak.json"
-    runs = json.loads(path.read_text()) if path.is_file() else {}
-    runs[run_doc["label"]] = run_doc
-    path.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
-    (out_dir / "soak.md").write_text(markdown(runs), encoding="utf-8")
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phones", type=int, required=True)
@@ -588,7 +577,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     doc = run(args)
     if not args.no_save:
-        save(doc, args.out_dir)
+        save_run(args.out_dir, "soak", doc, markdown)
     for b in doc["buckets"]:
         print(
             f"bucket {b['start_min']:g} min: sent {b['sent']} stored {b['stored']} lost "
