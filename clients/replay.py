@@ -199,6 +199,33 @@ def _check(response: httpx.Response, what: str) -> None:
 # ---------------------------------------------------------------------------- replay
 
 
+def phones_for(
+    recordings,
+    tokens: dict[str, str],
+    shift_s: int,
+    noise_s: float,
+    chunk_s: float,
+    max_samples: int,
+    *,
+    log=print,
+) -> list[Phone]:
+    """Every recording as a registered phone's frames: its noise window (None when its first
+    ``noise_s`` hold under 2 samples) and its chunks, stamps moved by ``shift_s`` seconds."""
+    phones = []
+    for r in recordings:
+        meta = r.recording.metadata
+        time_ns = to_ns(r.recording.time_s, shift_s)
+        acc = np.asarray(r.recording.acc_m_s2)
+        device = DeviceRef(meta.device_id, meta.building_id, meta.floor, tokens[meta.device_id])
+        noise = noise_frame(meta.device_id, time_ns, acc, noise_s)
+        if noise.n < 2:
+            log(f"{meta.device_id}: fewer than 2 samples in its first {noise_s} s; no noise sent")
+            noise = None
+        chunks = chunk_frames(meta.device_id, time_ns, acc, chunk_s, max_samples)
+        phones.append(Phone(device, noise, chunks))
+    return phones
+
+
 def replay(
     folder: str | Path,
     *,
@@ -233,18 +260,7 @@ def replay(
     now = clock()
     shift_s = math.floor(now - (t_last if speed == "max" else t_first))
 
-    phones = []
-    for r in recordings:
-        meta = r.recording.metadata
-        time_ns = to_ns(r.recording.time_s, shift_s)
-        acc = np.asarray(r.recording.acc_m_s2)
-        device = DeviceRef(meta.device_id, meta.building_id, meta.floor, tokens[meta.device_id])
-        noise = noise_frame(meta.device_id, time_ns, acc, noise_s)
-        if noise.n < 2:
-            log(f"{meta.device_id}: fewer than 2 samples in its first {noise_s} s; no noise sent")
-            noise = None
-        chunks = chunk_frames(meta.device_id, time_ns, acc, chunk_s, max_samples)
-        phones.append(Phone(device, noise, chunks))
+    phones = phones_for(recordings, tokens, shift_s, noise_s, chunk_s, max_samples, log=log)
 
     try:
         sender = open_sender(transport, api=api, zenoh_connect=[zenoh_connect], memory=memory)

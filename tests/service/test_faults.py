@@ -48,11 +48,9 @@ from sqlalchemy.engine import make_url
 from clients.replay import (
     Phone,
     _confirm_all,
-    chunk_frames,
-    noise_frame,
+    phones_for,
     read_recordings,
     replay,
-    to_ns,
 )
 from clients.replay import register as register_phones
 from pipeline import resample
@@ -607,19 +605,7 @@ def test_serve_killed_mid_event_resumes_it_and_assesses_it_once(topo, folder, tm
     tokens = register_phones(url, ADMIN_KEY, building_doc, docs)
     t_last = max(float(r.recording.time_s.max()) for r in recordings)
     shift_s = int(np.floor(time.time() - t_last))
-    phones = []
-    for r in recordings:
-        meta = r.recording.metadata
-        time_ns = to_ns(r.recording.time_s, shift_s)
-        acc = np.asarray(r.recording.acc_m_s2)
-        device = DeviceRef(meta.device_id, meta.building_id, meta.floor, tokens[meta.device_id])
-        phones.append(
-            Phone(
-                device,
-                noise_frame(meta.device_id, time_ns, acc, 10.0),
-                chunk_frames(meta.device_id, time_ns, acc, 1.0, 10_000),
-            )
-        )
+    phones = phones_for(recordings, tokens, shift_s, 10.0, 1.0, 10_000)
     acked: dict[str, set[int]] = {p.device.device_id: set() for p in phones}
 
     def send(sender: HttpSender, k: int) -> None:
