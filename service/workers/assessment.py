@@ -37,21 +37,8 @@ def load_reading(
     building = io.Building.from_dict(row.doc)
     recordings: list[io.PhoneRecording] = []
     failures: list[tuple[str, str]] = []
+    failed_metadata: dict[str, io.PhoneMetadata] = {}  # so a failed phone is named on its floor
     for device in repository.devices_of_building(session, building_id):
-        chunks = repository.chunks_in_range(session, device.device_id, start_ns, end_ns)
-        if not chunks:
-            failures.append((device.device_id, "no data stored in the event window"))
-            continue
-        stamps, samples = [], []
-        for chunk in chunks:
-            time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
-            keep = (time_ns >= start_ns) & (time_ns <= end_ns)
-            stamps.append(time_ns[keep])
-            samples.append(acc[keep])
-        time_ns = np.concatenate(stamps)
-        if time_ns.size < 2:
-            failures.append((device.device_id, "fewer than 2 samples in the event window"))
-            continue
         try:
             metadata = io.PhoneMetadata.from_dict(
                 device.doc,
@@ -62,13 +49,29 @@ def load_reading(
         except ValueError as exc:
             failures.append((device.device_id, str(exc)))
             continue
+        chunks = repository.chunks_in_range(session, device.device_id, start_ns, end_ns)
+        if not chunks:
+            failures.append((device.device_id, "no data stored in the event window"))
+            failed_metadata[device.device_id] = metadata
+            continue
+        stamps, samples = [], []
+        for chunk in chunks:
+            time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
+            keep = (time_ns >= start_ns) & (time_ns <= end_ns)
+            stamps.append(time_ns[keep])
+            samples.append(acc[keep])
+        time_ns = np.concatenate(stamps)
+        if time_ns.size < 2:
+            failures.append((device.device_id, "fewer than 2 samples in the event window"))
+            failed_metadata[device.device_id] = metadata
+            continue
         time_s = time_ns.astype(np.float64) / NS_PER_S
         acc_m_s2 = np.concatenate(samples).astype(np.float64)
         time_s.setflags(write=False)
         acc_m_s2.setflags(write=False)
         recordings.append(io.PhoneRecording(metadata, time_s, acc_m_s2, "contract"))
     recordings.sort(key=lambda r: r.device_id)
-    return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)))
+    return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)), failed_metadata)
 
 
 def run_chain(reading: io.FolderReading, config: dict[str, Any]) -> dict[str, Any]:

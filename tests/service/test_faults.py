@@ -168,8 +168,12 @@ def test_gaps_and_overlaps_are_reported_and_the_first_seq_wins(client, sessions)
     in_order = [make_frame("b17-f2-p02", s) for s in range(10)]
     token_c = register(client, "b17-f2-p02")["b17-f2-p02"]
     assert post(client, token_c, in_order).status_code == 200
+    register(client, "b17-f3-p01")  # registered, never sent
     with session_scope(sessions) as session:
         reading = load_reading(session, "b17", T0_NS, T0_NS + 10**10)
+    # a phone with no data is rejected on its own floor, not outside the building's floors
+    [(floor, device, reason)] = reading.rejections()
+    assert (floor, device) == (3, "b17-f3-p01") and "no data stored" in reason
     recs = {r.device_id: r for r in reading.recordings}
     assert recs[b].time_s.tobytes() == recs["b17-f2-p02"].time_s.tobytes()
     assert recs[b].acc_m_s2.tobytes() == recs["b17-f2-p02"].acc_m_s2.tobytes()
