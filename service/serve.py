@@ -130,7 +130,12 @@ class Service(_Lifecycle):
                 self.workers.start()
                 listeners.append(self.workers.on_ingest)
             self.app = create_app(self.settings, engine=self.engine, listeners=listeners)
-            self.ingestor = Ingestor(sessions, self.settings, self.app.state.notify_ingest)
+            self.ingestor = Ingestor(
+                sessions,
+                self.settings,
+                self.app.state.notify_ingest,
+                limiter=self.app.state.rate_limiter,
+            )
             if self.with_zenoh:
                 self.zenoh = ZenohTransport(self.ingestor, service_zenoh_config(self.settings))
                 self.zenoh.start()

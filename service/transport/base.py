@@ -49,9 +49,11 @@ from service.errors import (
     PayloadTooLarge,
     ServiceError,
     ServiceUnavailable,
+    TooManyRequests,
     Unauthorized,
     WireError,
 )
+from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store import repository
 from service.store.db import session_scope
@@ -189,11 +191,15 @@ class Ingestor:
         notify: IngestNotify | None = None,
         *,
         now_ns: Callable[[], int] = time.time_ns,
+        limiter: RateLimiter | None = None,
     ) -> None:
         self.sessions = sessions
         self.settings = settings
         self.notify = notify
         self.now_ns = now_ns
+        self.limiter = limiter
+        """Per-device-token chunk rate (the app's, so HTTP and zenoh share one bucket per
+        token); a chunk over it is refused ``rate_limited`` before it is decoded."""
         self._lock = threading.Lock()
         self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
         self._logged: dict[str, float] = {}
@@ -301,6 +307,15 @@ class Ingestor:
             else self.settings.max_noise_samples
         )
         device = self._authorise(where, token, devices.get(token) if token else None)
+        if kind is FrameKind.CHUNK and self.limiter is not None:
+            wait_s = self.limiter.take(device.token_hash)
+            if wait_s is not None:
+                raise TooManyRequests(
+                    f"device {device.device_id!r} is over its ingest rate of "
+                    f"{self.limiter.rate:g} chunks/s (burst {self.limiter.burst:g}); chunk "
+                    "refused, send it again later",
+                    retry_after_s=self.limiter.retry_after_header(wait_s),
+                )
         frame = wire.decode_frame(payload, max_samples=max_samples)
         outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
         if frame.kind is not kind:

@@ -17,6 +17,7 @@ from sqlalchemy.exc import OperationalError
 
 from service import wire
 from service.demo import free_port
+from service.ratelimit import RateLimiter
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.transport import DeliveryError, DeviceRef, Ingestor, device_key
@@ -216,3 +217,28 @@ def test_the_database_down_is_unavailable_to_the_sender_not_an_ingest_bug(
         phone_of_dead.close()
         service.close()
         engine.dispose()
+
+
+def test_a_device_over_its_rate_is_refused_on_zenoh_too(loopback, settings, sessions):
+    _, tokens, _, _ = loopback
+    now = [0.0]
+    limiter = RateLimiter(1.0, 2, clock=lambda: now[0])  # 1 chunk/s after a burst of 2
+    ingestor = Ingestor(sessions, settings, limiter=limiter)
+    key = device_key("b17", 1, "b17-f1-p01", "chunk")
+
+    def send(seq: int, token: str):
+        return ingestor.handle(key, wire.encode_frame(make_frame("b17-f1-p01", seq)), token)
+
+    token = tokens["b17-f1-p01"]
+    assert [send(s, token).accepted for s in range(2)] == [[0], [1]]
+    over = send(2, token)
+    assert over.error.code == "rate_limited" and stored(sessions, "b17-f1-p01") == [0, 1]
+    assert send(3, "forged-token").error.code == "invalid_token"  # spends no one's bucket
+    other = ingestor.handle(
+        device_key("b17", 2, "b17-f2-p02", "chunk"),
+        wire.encode_frame(make_frame("b17-f2-p02", 0)),
+        tokens["b17-f2-p02"],
+    )
+    assert other.accepted == [0]  # another device is not affected
+    now[0] += 1.0
+    assert send(2, token).accepted == [2]  # the refused chunk, sent again later
