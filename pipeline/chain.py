@@ -53,7 +53,8 @@ CONFIG_VERSION = 3
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
 the phones' own clocks (:func:`pipeline.sync.estimate_clock_offsets`); the band's
-bootstrap draws only phones the consensus kept."""
+bootstrap draws only phones the consensus kept; a non-green placard resting on a floor
+where a phone was outvoted through much of the shaking is ``unknown`` (``tag``)."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -87,7 +88,13 @@ DEFAULT_CONFIG: dict = {
         "band_replicates": 40,
         "band_seed": 0,
     },
-    "tag": {"limits": DEFAULT_DRIFT_LIMITS},
+    "tag": {
+        "limits": DEFAULT_DRIFT_LIMITS,
+        # a floor where this many phones were outvoted on over this share of the shaking
+        # is contested: a non-green placard resting on it is not posted (see _tag)
+        "contested_min_phones": 1,
+        "contested_fraction": 0.2,
+    },
 }
 """Defaults of every step (``CONFIG_VERSION``). ``merge_config`` applies overrides."""
 
@@ -249,7 +256,8 @@ def assess(
         )
         band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
-        tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg)
+        contested = _contested_floors(live, window, cfg)
+        tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg, contested)
 
     t_start = epoch0 + grid_t0 + window.start / fs
     t_end = epoch0 + grid_t0 + window.end / fs
@@ -799,11 +807,31 @@ def _stories(peak, band, sources) -> list[dict]:
     return out
 
 
-def _tag(stories: list[dict], structure_type: str, cfg: dict) -> tuple[str, float | None, str]:
+def _contested_floors(live, window, cfg) -> dict[int, int]:
+    """Floor -> phones its floor mates outvoted on over ``contested_fraction`` of the window,
+    for floors with at least ``contested_min_phones`` of them."""
+    w = slice(window.start, window.end)
+    params = cfg["tag"]
+    counts: dict[int, int] = {}
+    for p in live:
+        if p.consensus_bad is not None and p.consensus_bad[w].mean() > params["contested_fraction"]:
+            counts[p.floor] = counts.get(p.floor, 0) + 1
+    return {f: k for f, k in counts.items() if k >= params["contested_min_phones"]}
+
+
+def _tag(
+    stories: list[dict], structure_type: str, cfg: dict, contested: dict[int, int] | None = None
+) -> tuple[str, float | None, str]:
     """The placard, never more definite than the data.
 
     ``unknown`` when no story could be estimated, when some could not and the
-    others do not reach red, or when the 90 % band spans green to red.
+    others do not reach red, when the 90 % band spans green to red, or when the
+    story that sets a non-green placard touches a *contested* floor (one where
+    ``contested_min_phones`` phones were outvoted by their floor mates on over
+    ``contested_fraction`` of the shaking, :func:`_contested_floors`): honest
+    phones on a floor agree, so a floor that disagrees with itself cannot carry a
+    restrictive placard, and a few fake phones can force ``unknown`` but not red
+    (bench/sybil.py; none of the 27 honest bench buildings has a contested floor).
     Otherwise the most severe tag the 90 % band reaches: a green placard is
     posted only when the whole band is green (the point estimate's tag is in
     the reason). Erring to the more restrictive placard is ATC-20's practice.
@@ -827,6 +855,18 @@ def _tag(stories: list[dict], structure_type: str, cfg: dict) -> tuple[str, floa
     rank = {t: i for i, t in enumerate(TAGS)}
     if rank[tag_high] - rank[tag_low] >= 2:
         return "unknown", max_peak, f"the 90 % band spans {tag_low} to {tag_high}"
+    for s, high in zip(known, highs, strict=True):
+        floors = {s["story"] - 1, s["story"]} & set(contested or {})
+        drives = tag_for_drift(high, structure_type, limits) == tag_high
+        if tag_high != "green" and floors and drives:
+            f = min(floors)
+            return (
+                "unknown",
+                max_peak,
+                f"story {s['story']} would make it {tag_high}, but floor {f} is contested: "
+                f"{contested[f]} of its phones disagree with the others through much of the "
+                "shaking",
+            )
     return (
         tag_high,
         max_peak,

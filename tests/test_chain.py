@@ -171,3 +171,30 @@ def test_cli_assess_reports_a_missing_folder(tmp_path, capsys):
     assert main(["assess", str(tmp_path / "nope"), "--out", str(tmp_path / "r.json")]) == 2
     assert "not a folder" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_a_placard_resting_on_a_contested_floor_is_not_posted():
+    from pipeline.chain import _contested_floors, _Phone, _tag
+    from pipeline.integrate import ShakingWindow
+
+    def story(k, peak):
+        return {"story": k, "source": "measured", "peak_idr": peak,
+                "peak_idr_low": 0.9 * peak, "peak_idr_high": 1.1 * peak}  # fmt: skip
+
+    stories = [story(1, 0.004), story(2, 0.03)]  # story 2 (floors 1-2) makes it red
+    cfg = merge_config(None)
+    assert _tag(stories, "steel-moment-frame", cfg, {})[0] == "red"
+    tag, _, reason = _tag(stories, "steel-moment-frame", cfg, {2: 1})
+    assert tag == "unknown" and "floor 2 is contested" in reason
+    assert _tag(stories, "steel-moment-frame", cfg, {0: 1})[0] == "red"  # not what drives it
+    assert _tag([story(1, 0.004)], "steel-moment-frame", cfg, {1: 3})[0] == "green"
+
+    window = ShakingWindow(100, 200, 200.0)
+    phones = []
+    for floor, outvoted in ((1, 30), (1, 0), (2, 10), (2, 0)):  # samples of the window
+        p = _Phone(rec=None, floor=floor)
+        p.consensus_bad = np.zeros(300, dtype=bool)
+        p.consensus_bad[100 : 100 + outvoted] = True
+        p.consensus_bad[:100] = True  # before the shaking: does not count
+        phones.append(p)
+    assert _contested_floors(phones, window, cfg) == {1: 1}
