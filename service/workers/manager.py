@@ -409,18 +409,31 @@ class Workers:
                 assessment.max_peak_idr,
             )
         except Exception:
-            self.counts["failed_assessments"] += 1
-            log.exception("%s: assessment of event %s failed", job.building_id, job.event_id)
-            try:
-                with session_scope(self.sessions) as session:
-                    repository.update_event(session, job.event_id, status="failed")
-            except Exception:
-                log.exception("could not mark event %s failed", job.event_id)
+            self._job_failed(job)
         finally:
-            self._queue.put(("done", job.building_id, job.event_id, ok))
-            with self._idle:
-                self._busy -= 1
-                self._idle.notify_all()
+            self._job_done(job, ok)
+
+    def _before_write(self, session: Session, building_id: str) -> None:
+        """What a job's write needs first: nothing here (``OwnedWorkers`` re-checks its lease)."""
+
+    def _job_failed(self, job: AssessmentJob) -> None:
+        """Count and log the job's exception (call it in the handler) and mark its event
+        ``failed``, best effort."""
+        self.counts["failed_assessments"] += 1
+        log.exception("%s: assessment of event %s failed", job.building_id, job.event_id)
+        try:
+            with session_scope(self.sessions) as session:
+                self._before_write(session, job.building_id)
+                repository.update_event(session, job.event_id, status="failed")
+        except Exception:
+            log.exception("could not mark event %s failed", job.event_id)
+
+    def _job_done(self, job: AssessmentJob, ok: bool) -> None:
+        """Tell the worker thread the job ended, and the pool's waiters that one is idle."""
+        self._queue.put(("done", job.building_id, job.event_id, ok))
+        with self._idle:
+            self._busy -= 1
+            self._idle.notify_all()
 
     def _chain(self, reading) -> dict[str, Any]:
         config = self.config.chain_config

@@ -146,19 +146,12 @@ class OwnedWorkers(Workers):
                 "%s: assessment of event %s not written: %s", job.building_id, job.event_id, exc
             )
         except Exception:
-            self.counts["failed_assessments"] += 1
-            log.exception("%s: assessment of event %s failed", job.building_id, job.event_id)
-            try:
-                with session_scope(self.sessions) as session:
-                    self._hold(session, job.building_id)
-                    repository.update_event(session, job.event_id, status="failed")
-            except Exception:
-                log.exception("could not mark event %s failed", job.event_id)
+            self._job_failed(job)
         finally:
-            self._queue.put(("done", job.building_id, job.event_id, ok))
-            with self._idle:
-                self._busy -= 1
-                self._idle.notify_all()
+            self._job_done(job, ok)
+
+    def _before_write(self, session: Session, building_id: str) -> None:
+        self._hold(session, building_id)
 
     def _save(self, session: Session, job: AssessmentJob, result: dict):
         """Lease held, first assessment only while not assessed, then the row; one commit."""

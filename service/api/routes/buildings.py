@@ -28,6 +28,9 @@ EndTime = Annotated[
     Query(description="keep events that started at or before this time (ISO-8601; UTC if no zone)"),
 ]
 Limit = Annotated[int, Query(ge=1, le=1000, description="most rows returned")]
+BuildingFilter = Annotated[
+    str | None, Query(pattern=ID_PATTERN.pattern, description="only this building")
+]
 
 
 def as_utc(value: datetime | None) -> datetime | None:

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter
 
-from fastapi import APIRouter, Query
-
-from pipeline.contract import ID_PATTERN
 from service.api.deps import SessionDep
-from service.api.routes.buildings import EndTime, Limit, StartTime, time_window
+from service.api.routes.buildings import BuildingFilter, EndTime, Limit, StartTime, time_window
 from service.api.schemas import EventOut
 from service.store import repository
 
@@ -26,9 +23,7 @@ def list_events(
     session: SessionDep,
     starttime: StartTime = None,
     endtime: EndTime = None,
-    building_id: Annotated[
-        str | None, Query(pattern=ID_PATTERN.pattern, description="only this building")
-    ] = None,
+    building_id: BuildingFilter = None,
     limit: Limit = 100,
 ) -> list[EventOut]:
     start, end = time_window(starttime, endtime)

@@ -14,12 +14,18 @@ from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pipeline.contract import ID_PATTERN
 from pipeline.times import iso_utc
 from pipeline.units import NS_PER_S
 from service import exports
 from service.api.deps import SessionDep
-from service.api.routes.buildings import BuildingId, EndTime, Limit, StartTime, time_window
+from service.api.routes.buildings import (
+    BuildingFilter,
+    BuildingId,
+    EndTime,
+    Limit,
+    StartTime,
+    time_window,
+)
 from service.api.schemas import Tag
 from service.errors import InvalidInput, NotFound
 from service.store import repository
@@ -143,9 +149,7 @@ def events_quakeml(
     session: SessionDep,
     starttime: StartTime = None,
     endtime: EndTime = None,
-    building_id: Annotated[
-        str | None, Query(pattern=ID_PATTERN.pattern, description="only this building")
-    ] = None,
+    building_id: BuildingFilter = None,
     limit: Limit = 100,
 ) -> Response:
     start, end = time_window(starttime, endtime)
