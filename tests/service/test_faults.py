@@ -264,6 +264,22 @@ def test_assessment_jobs_wait_for_the_database(rig, monkeypatch):
     assert rig.workers.counts["failed_assessments"] == 0
 
 
+def test_an_assessment_that_raises_marks_its_event_failed_once(rig, monkeypatch):
+    """A chain error is not retried as an outage: the event is marked failed, counted once."""
+    phones = four_phones(rig, shaken_floors=(0, 2))
+    rig.play(phones, DURATION_S)
+
+    def broken(reading):
+        raise RuntimeError("the chain broke")
+
+    monkeypatch.setattr(rig.workers, "_chain", broken)
+    rig.clock.now += 5.1
+    rig.workers.tick()
+    (event,) = events(rig.sessions)
+    assert event.status == "failed" and n_assessments(rig.sessions, event.id) == 0
+    assert rig.workers.counts["failed_assessments"] == 1
+
+
 # --------------------------------------------------------------------------- C3
 
 
