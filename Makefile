@@ -10,9 +10,10 @@ DEMO_OUT ?= demo-out
 GROUND_MOTIONS ?= ../shared/data/ground_motions
 
 # System libraries openseespy (the simulator's building model) links against; the tests
-# also need the headless browser of the dashboard test (tests/service/test_dashboard_browser.py).
+# also need the headless browser of the dashboard test (tests/service/test_dashboard_browser.py)
+# and strace for the power-cut simulation (tests/service/test_faults_storage.py).
 SYSTEM_PACKAGES := libblas3 liblapack3
-TEST_SYSTEM_PACKAGES := $(SYSTEM_PACKAGES) chromium
+TEST_SYSTEM_PACKAGES := $(SYSTEM_PACKAGES) chromium strace
 
 .PHONY: demo test lint bench system-deps test-system-deps clean
 
