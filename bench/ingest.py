@@ -664,10 +664,12 @@ def markdown(runs: dict[str, dict]) -> str:
             )
     lines += [
         "",
-        "Where the time goes (cProfile of `Ingestor.handle_many` in-process, and the "
-        "serve/api pairs above): per chunk, the frame decode and checks, the SHA-256 and the "
-        "row, the executemany and the commit's fsync (one per zenoh batch of up to 1,024 "
-        "chunks, one per HTTP request), then the workers in the same process: every 0.25 s "
+        "Where the time goes (cProfile and per-thread CPU time of `Ingestor.check_many` / "
+        "`store_checked` and the workers' bursts in the serve under this bench, and the "
+        "serve/api pairs above): per chunk, the frame decode and checks and the SHA-256 (the "
+        "zenoh checking thread), the multi-row INSERTs and the commit's fsync (the committing "
+        "thread, one commit per zenoh batch of up to 4,096 chunks while the next batch is "
+        "checked; one per HTTP request), then the workers in the same process: every 0.25 s "
         "tick their thread takes what was queued, reads the noise windows of devices new to "
         "it in one query, and runs all the chunks through the devices' STA/LTA detectors "
         "together (a device's chunks as one piece, all devices in one vectorised call, "

@@ -53,7 +53,7 @@ import hashlib
 import json
 import struct
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Annotated, Any
 
@@ -108,6 +108,9 @@ _SAMPLE_DTYPE = np.dtype("<f4")
 SAMPLE_BYTES = _STAMP_DTYPE.itemsize + 3 * _SAMPLE_DTYPE.itemsize
 """Bytes per sample in a frame and in a stored payload: one stamp and three axes."""
 
+_EMPTY_FRAME = "a frame holds at least one sample, got 0"
+"""The refusal of a frame without samples (the constructor's and the decoder's)."""
+
 HARD_MAX_SAMPLES_PER_FRAME = 100_000
 """Upper bound of the ``max_*_samples`` settings and of the JSON schema's array caps."""
 
@@ -135,6 +138,12 @@ class Frame:
     seq: int
     time_ns: np.ndarray
     acc_m_s2: np.ndarray
+    # derived once at construction (the arrays are read-only): the checks, the store and
+    # the workers each ask, and a property per ask cost more than the rest of a frame
+    n: int = field(init=False, repr=False)
+    """Number of samples."""
+    t_first_ns: int = field(init=False, repr=False)
+    t_last_ns: int = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         try:
@@ -142,10 +151,7 @@ class Frame:
         except ValueError:
             raise WireError(f"frame kind {self.kind!r} is not 1 (chunk) or 2 (noise)") from None
         _check_device_id(self.device_id)
-        if isinstance(self.seq, bool) or not isinstance(self.seq, (int, np.integer)):
-            raise WireError(f"seq {self.seq!r} is not an integer", code="bad_seq")
-        if not 0 <= int(self.seq) <= MAX_SEQ:
-            raise WireError(f"seq {self.seq} is outside 0..2**63-1", code="bad_seq")
+        _check_seq(self.seq)
         time_ns = np.ascontiguousarray(self.time_ns)
         if time_ns.dtype.kind not in "iu":
             raise WireError(
@@ -171,29 +177,57 @@ class Frame:
         object.__setattr__(self, "seq", int(self.seq))
         object.__setattr__(self, "time_ns", time_ns)
         object.__setattr__(self, "acc_m_s2", acc32)
+        object.__setattr__(self, "n", int(time_ns.size))
+        object.__setattr__(self, "t_first_ns", int(time_ns[0]))
+        object.__setattr__(self, "t_last_ns", int(time_ns[-1]))
         time_ns.setflags(write=False)
         acc32.setflags(write=False)
 
-    @property
-    def n(self) -> int:
-        """Number of samples."""
-        return int(self.time_ns.size)
+    @classmethod
+    def _of_payload(cls, kind: FrameKind, device_id: str, seq: int, payload: bytes) -> Frame:
+        """A frame over a stored-layout ``payload`` (immutable ``bytes``, ``n * SAMPLE_BYTES``
+        long): the arrays are read-only views of it and it is :meth:`payload` itself.
+
+        What decoding uses: the constructor's checks (device id, seq, samples), without its
+        copies and conversions of arrays that already have the stored dtypes. A decoded
+        chunk costs one copy (the payload out of the message) instead of three.
+        """
+        _check_device_id(device_id)
+        _check_seq(seq)
+        n = len(payload) // SAMPLE_BYTES
+        if n == 0:
+            raise WireError(_EMPTY_FRAME, code="empty_frame")
+        time_ns = np.frombuffer(payload, dtype=_STAMP_DTYPE, count=n)
+        acc = np.frombuffer(payload, dtype=_SAMPLE_DTYPE, offset=8 * n).reshape(n, 3)
+        _check_values(time_ns, acc, acc)  # the shapes are right by construction
+        frame = object.__new__(cls)
+        # a frozen dataclass: its fields are set as __init__ would, the payload kept too
+        frame.__dict__.update(
+            kind=kind,
+            device_id=device_id,
+            seq=seq,
+            time_ns=time_ns,
+            acc_m_s2=acc,
+            n=n,
+            t_first_ns=int(time_ns[0]),
+            t_last_ns=int(time_ns[-1]),
+            _payload=payload,
+        )
+        return frame
 
     def payload(self) -> bytes:
         """The stored form: n int64 stamps, then n x 3 float32 samples (little-endian)."""
-        return self.time_ns.tobytes() + self.acc_m_s2.tobytes()
+        payload = self.__dict__.get("_payload")
+        if payload is None:  # built once: the store, the hash and the encoder all ask
+            payload = self.__dict__["_payload"] = self.time_ns.tobytes() + self.acc_m_s2.tobytes()
+        return payload
 
     def payload_sha256(self) -> str:
-        """SHA-256 hex of :meth:`payload`: equal for an identical resend."""
-        return hashlib.sha256(self.payload()).hexdigest()
-
-    @property
-    def t_first_ns(self) -> int:
-        return int(self.time_ns[0])
-
-    @property
-    def t_last_ns(self) -> int:
-        return int(self.time_ns[-1])
+        """SHA-256 hex of :meth:`payload`: equal for an identical resend (computed once)."""
+        digest = self.__dict__.get("_sha256")
+        if digest is None:
+            digest = self.__dict__["_sha256"] = hashlib.sha256(self.payload()).hexdigest()
+        return digest
 
 
 def _check_device_id(device_id: object) -> None:
@@ -203,6 +237,13 @@ def _check_device_id(device_id: object) -> None:
         )
 
 
+def _check_seq(seq: object) -> None:
+    if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)):
+        raise WireError(f"seq {seq!r} is not an integer", code="bad_seq")
+    if not 0 <= int(seq) <= MAX_SEQ:
+        raise WireError(f"seq {seq} is outside 0..2**63-1", code="bad_seq")
+
+
 def _check_samples(
     time_ns: np.ndarray, acc: np.ndarray, acc32: np.ndarray, max_samples: int
 ) -> None:
@@ -210,7 +251,7 @@ def _check_samples(
         raise WireError(f"time_ns must be one-dimensional, got shape {time_ns.shape}")
     n = time_ns.size
     if n == 0:
-        raise WireError("a frame holds at least one sample, got 0", code="empty_frame")
+        raise WireError(_EMPTY_FRAME, code="empty_frame")
     if n > max_samples:
         raise WireError(
             f"{n} samples exceed the limit of {max_samples} per frame", code="too_many_samples"
@@ -220,13 +261,18 @@ def _check_samples(
             f"acc_m_s2 has shape {acc.shape}; {n} stamps need ({n}, 3) samples",
             code="axis_length_mismatch",
         )
+    _check_values(time_ns, acc, acc32)
+
+
+def _check_values(time_ns: np.ndarray, acc: np.ndarray, acc32: np.ndarray) -> None:
+    """Samples finite (as float32) and stamps strictly increasing; the shapes are checked."""
     if not np.isfinite(acc32).all():  # the method: a quarter of np.all's overhead
         bad = int(np.argmin(np.isfinite(acc32).all(axis=1)))
         raise WireError(
             f"sample {bad} is not finite as float32 ({acc[bad].tolist()})",
             code="non_finite_sample",
         )
-    if n > 1:
+    if time_ns.size > 1:
         backwards = time_ns[1:] <= time_ns[:-1]  # np.diff's overhead is most of a 1-s chunk's
         if backwards.any():
             bad = int(np.argmax(backwards))
@@ -254,51 +300,63 @@ def encode_frames(frames: Iterable[Frame]) -> bytes:
 
 def _decode_at(buf: bytes | memoryview, offset: int, max_samples: int) -> tuple[Frame, int]:
     view = memoryview(buf)
-    where = f"frame at byte {offset}"
     if len(view) - offset < HEADER.size:
         raise WireFormatError(
-            f"{where}: {len(view) - offset} bytes left, a frame header needs {HEADER.size}",
+            f"{_at(offset)}: {len(view) - offset} bytes left, a frame header needs {HEADER.size}",
             code="truncated_frame",
         )
     magic, version, kind, reserved, seq, n, id_len = HEADER.unpack_from(view, offset)
     if magic != MAGIC:
-        raise WireFormatError(f"{where}: magic {bytes(magic)!r} is not {MAGIC!r}", code="bad_magic")
+        raise WireFormatError(
+            f"{_at(offset)}: magic {bytes(magic)!r} is not {MAGIC!r}", code="bad_magic"
+        )
     if version != VERSION:
         raise WireFormatError(
-            f"{where}: version {version} is not supported (only {VERSION})", code="bad_version"
+            f"{_at(offset)}: version {version} is not supported (only {VERSION})",
+            code="bad_version",
         )
     if reserved != 0:
-        raise WireFormatError(f"{where}: reserved field is {reserved}, must be 0")
-    if kind not in (FrameKind.CHUNK, FrameKind.NOISE):
-        raise WireError(f"{where}: kind {kind} is not 1 (chunk) or 2 (noise)", code="bad_kind")
+        raise WireFormatError(f"{_at(offset)}: reserved field is {reserved}, must be 0")
+    frame_kind = _KINDS.get(kind)
+    if frame_kind is None:
+        raise WireError(
+            f"{_at(offset)}: kind {kind} is not 1 (chunk) or 2 (noise)", code="bad_kind"
+        )
     if n > max_samples:
         # refuse before touching the samples: the size check is the cheap one
         raise WireError(
-            f"{where}: {n} samples exceed the limit of {max_samples} per frame",
+            f"{_at(offset)}: {n} samples exceed the limit of {max_samples} per frame",
             code="too_many_samples",
         )
     start = offset + HEADER.size
     end = start + id_len + n * SAMPLE_BYTES
     if end > len(view):
         raise WireFormatError(
-            f"{where}: declares {end - offset} bytes (id_len {id_len}, n {n}), "
+            f"{_at(offset)}: declares {end - offset} bytes (id_len {id_len}, n {n}), "
             f"only {len(view) - offset} present",
             code="truncated_frame",
         )
     try:
-        device_id = bytes(view[start : start + id_len]).decode("utf-8")
+        device_id = str(view[start : start + id_len], "utf-8")
     except UnicodeDecodeError:
-        raise WireFormatError(f"{where}: device_id is not UTF-8", code="bad_device_id") from None
-    stamps_at = start + id_len
-    time_ns = np.frombuffer(view, dtype=_STAMP_DTYPE, count=n, offset=stamps_at)
-    acc = np.frombuffer(view, dtype=_SAMPLE_DTYPE, count=3 * n, offset=stamps_at + 8 * n)
+        raise WireFormatError(
+            f"{_at(offset)}: device_id is not UTF-8", code="bad_device_id"
+        ) from None
     try:
-        # Frame copies float32 samples itself; the stamps are copied here (it keeps int64 as is)
-        frame = Frame(FrameKind(kind), device_id, seq, time_ns.copy(), acc.reshape(n, 3))
+        # the stored layout is the frame's tail: one copy out of the (maybe mutable) buffer
+        frame = Frame._of_payload(frame_kind, device_id, seq, bytes(view[start + id_len : end]))
     except WireError as exc:
-        exc.detail = f"{where}: {exc.detail}"
+        exc.detail = f"{_at(offset)}: {exc.detail}"
         raise
     return frame, end
+
+
+_KINDS = {int(kind): kind for kind in FrameKind}
+
+
+def _at(offset: int) -> str:
+    """How a refusal names the frame it found wrong."""
+    return f"frame at byte {offset}"
 
 
 def decode_frame(buf: bytes, *, max_samples: int = HARD_MAX_SAMPLES_PER_FRAME) -> Frame:
@@ -509,21 +567,25 @@ def check_stamp_range(
     oldest_ns = None if max_past_age_s is None else now_ns - int(max_past_age_s * NS_PER_S)
     for frame in frames:
         first, last = frame.t_first_ns, frame.t_last_ns
-        what = f"{frame.kind.name.lower()} {frame.device_id}/{frame.seq}"
         if first < earliest_ns:
             raise WireError(
-                f"{what}: stamp {first} ns is before 2000-01-01; stamps are UNIX epoch ns",
+                f"{_what(frame)}: stamp {first} ns is before 2000-01-01; stamps are UNIX epoch ns",
                 code="timestamp_out_of_range",
             )
         if oldest_ns is not None and first < oldest_ns:
             raise WireError(
-                f"{what}: stamp {first} ns is more than {max_past_age_s} s in the past",
+                f"{_what(frame)}: stamp {first} ns is more than {max_past_age_s} s in the past",
                 code="timestamp_out_of_range",
             )
         if latest_ns is not None and last > latest_ns:
             ahead_s = (last - now_ns) / NS_PER_S
             raise WireError(
-                f"{what}: stamp {last} ns is {ahead_s:.1f} s ahead of the server's clock "
-                f"(tolerance {max_future_skew_s} s)",
+                f"{_what(frame)}: stamp {last} ns is {ahead_s:.1f} s ahead of the server's "
+                f"clock (tolerance {max_future_skew_s} s)",
                 code="timestamp_out_of_range",
             )
+
+
+def _what(frame: Frame) -> str:
+    """How a refusal names a frame: ``chunk b17-f2-p03/7``."""
+    return f"{frame.kind.name.lower()} {frame.device_id}/{frame.seq}"

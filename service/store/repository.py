@@ -18,7 +18,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, insert, select, text
+from sqlalchemy import delete, func, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -184,41 +184,63 @@ def device_for_token(session: Session, token: str) -> Device | None:
     return session.scalars(select(Device).where(Device.token_hash == hash_token(token))).first()
 
 
+@dataclass(frozen=True)
+class TokenDevice:
+    """A device as the ingest path checks it, from :func:`devices_for_tokens`.
+
+    The key fields as plain values (a message's checks read them without the ORM's
+    attribute machinery) and ``device``, the detached ORM object the ingest listeners
+    get, holding just :data:`INGEST_DEVICE_COLUMNS` (``doc`` and the times are not set).
+    """
+
+    device_id: str
+    building_id: str
+    floor: int
+    token_hash: str
+    device: Device
+    row: tuple
+    """The stored values it was built from: it is reused while the store still has them."""
+
+
 def devices_for_tokens(
     session: Session,
     tokens: Iterable[str],
-    known: dict[str, tuple[tuple, Device]] | None = None,
-) -> dict[str, Device]:
+    known: dict[str, TokenDevice] | None = None,
+) -> dict[str, TokenDevice]:
     """:func:`device_for_token` for many tokens in one query: ``{token: device}`` of the known.
 
-    For the ingest path, which reads only :data:`INGEST_DEVICE_COLUMNS`: the
-    devices come back as detached objects holding just those (``doc`` and the
-    times are not set). ``known`` (``{token_hash: (row, device)}``, the
-    caller's, kept between calls) reuses an object while the stored row still
-    has the same values: the query runs every call, so a rotated token or a
-    moved device is seen at once, but no ORM object is built per message
-    (their construction, and the garbage collection it drives, was most of
-    the cost of a batch).
+    ``known`` (``{token_hash: device}``, the caller's, kept between calls) reuses an
+    entry while the stored row still has the same values: the query runs every call,
+    so a rotated token or a moved device is seen at once, but no ORM object is built
+    per message (their construction, and the garbage collection it drives, was most of
+    the cost of a batch). The query goes to the driver as it is: SQLAlchemy's expansion of
+    a thousand ``IN`` parameters and its per-row result processing cost more than the
+    query (the values are strings and numbers, which need no conversion).
     """
     known = {} if known is None else known
     by_hash = {hash_token(t): t for t in set(tokens)}
-    found: dict[str, Device] = {}
-    hashes = sorted(by_hash)
+    found: dict[str, TokenDevice] = {}
     names = [column.key for column in INGEST_DEVICE_COLUMNS]
     hash_at = names.index("token_hash")
+    hashes = sorted(by_hash)
+    conn, mark = session.connection(), _placeholder(session)
+    rows: list[tuple] = []
     for i in range(0, len(hashes), STORED_LOOKUP_BATCH):
         part = hashes[i : i + STORED_LOOKUP_BATCH]
-        rows = session.execute(select(*INGEST_DEVICE_COLUMNS).where(Device.token_hash.in_(part)))
-        for row in rows:
-            values = tuple(row)
-            token_hash = values[hash_at]
-            entry = known.get(token_hash)
-            if entry is None or entry[0] != values:
-                entry = known[token_hash] = (
-                    values,
-                    Device(**dict(zip(names, values, strict=True))),
-                )
-            found[by_hash[token_hash]] = entry[1]
+        sql = (
+            f"SELECT {', '.join(names)} FROM {Device.__tablename__} "
+            f"WHERE token_hash IN {_marks(mark, len(part))}"
+        )
+        rows.extend(tuple(row) for row in conn.exec_driver_sql(sql, tuple(part)))
+    for values in rows:
+        token_hash = values[hash_at]
+        entry = known.get(token_hash)
+        if entry is None or entry.row != values:
+            device = Device(**dict(zip(names, values, strict=True)))
+            entry = known[token_hash] = TokenDevice(
+                device.device_id, device.building_id, device.floor, token_hash, device, values
+            )
+        found[by_hash[token_hash]] = entry
     return found
 
 
@@ -324,22 +346,26 @@ def _store_chunks_once(
     # device IN (...) AND seq IN (...), kept to the pairs asked for: a tenth of the time of a
     # row-value IN on SQLite. A batch's phones send about the same seqs, so the superset stays
     # small; the lists are cut to keep under SQLite's 32,766 parameters per statement.
+    # (the driver's own query, as in devices_for_tokens)
+    conn, mark = session.connection(), _placeholder(session)
     for i in range(0, len(devices), STORED_LOOKUP_BATCH):
         for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
-            rows = session.execute(
-                select(Chunk.device_id, Chunk.seq, Chunk.payload_sha256).where(
-                    Chunk.device_id.in_(devices[i : i + STORED_LOOKUP_BATCH]),
-                    Chunk.seq.in_(seqs[j : j + STORED_LOOKUP_BATCH]),
-                )
+            some_devices = devices[i : i + STORED_LOOKUP_BATCH]
+            some_seqs = seqs[j : j + STORED_LOOKUP_BATCH]
+            sql = (
+                f"SELECT device_id, seq, payload_sha256 FROM {Chunk.__tablename__} "
+                f"WHERE device_id IN {_marks(mark, len(some_devices))} "
+                f"AND seq IN {_marks(mark, len(some_seqs))}"
             )
+            rows = conn.exec_driver_sql(sql, (*some_devices, *some_seqs))
             stored.update({(d, seq): digest for d, seq, digest in rows if (d, seq) in keys})
+    received = _bind_value(session, Chunk.__table__.c.received_at, received_at)
     reports: dict[str, IngestReport] = {}
-    new_rows: list[dict[str, Any]] = []
+    new_rows: list[tuple] = []
     for device_id, frames in frames_by_device.items():
         report = reports[device_id] = IngestReport(device_id=device_id)
         for frame in frames:
-            payload = frame.payload()
-            digest = hashlib.sha256(payload).hexdigest()  # Frame.payload_sha256, computed once
+            digest = frame.payload_sha256()
             known = stored.get((device_id, frame.seq))
             if known == digest:
                 report.duplicate.append(frame.seq)
@@ -352,27 +378,86 @@ def _store_chunks_once(
                     )
                 )
             else:
+                # CHUNK_COLUMNS' order
                 new_rows.append(
-                    {
-                        "device_id": device_id,
-                        "seq": frame.seq,
-                        "t_first_ns": frame.t_first_ns,
-                        "t_last_ns": frame.t_last_ns,
-                        "n_samples": frame.n,
-                        "payload_sha256": digest,
-                        "payload": payload,
-                        "received_at": received_at,
-                    }
+                    (
+                        device_id,
+                        frame.seq,
+                        frame.t_first_ns,
+                        frame.t_last_ns,
+                        frame.n,
+                        digest,
+                        frame.payload(),
+                        received,
+                    )
                 )
                 stored[(device_id, frame.seq)] = digest
                 report.accepted.append(frame.seq)
                 report.accepted_frames.append(frame)
                 report.outcomes.append("accepted")
-    if new_rows:
-        # one executemany of the table's INSERT, not an ORM object per chunk: a third the time
-        session.execute(insert(Chunk.__table__), new_rows)
+    _insert_rows(session, Chunk.__tablename__, CHUNK_COLUMNS, new_rows)
     session.commit()
     return reports
+
+
+CHUNK_COLUMNS = (
+    "device_id",
+    "seq",
+    "t_first_ns",
+    "t_last_ns",
+    "n_samples",
+    "payload_sha256",
+    "payload",
+    "received_at",
+)
+"""The columns of a stored chunk, in the order of :func:`_store_chunks_once`'s rows."""
+
+ROWS_PER_INSERT = 500
+"""Rows per multi-row ``INSERT`` (8 parameters each: well under SQLite's 32,766)."""
+
+_PLACEHOLDERS = {"qmark": "?", "format": "%s", "pyformat": "%s"}
+"""The positional parameter marker of each DBAPI paramstyle the store's drivers use
+(sqlite3: ``qmark``; psycopg: ``pyformat``, which takes ``%s`` for positional values)."""
+
+
+def _placeholder(session: Session) -> str:
+    dialect = session.get_bind().dialect
+    try:
+        return _PLACEHOLDERS[dialect.paramstyle]
+    except KeyError:
+        raise ValueError(
+            f"the {dialect.name} driver's paramstyle {dialect.paramstyle!r} is not one of "
+            f"{sorted(_PLACEHOLDERS)}"
+        ) from None
+
+
+def _bind_value(session: Session, column, value: Any) -> Any:
+    """``value`` as the column's type hands it to the driver (a SQLite ``DATETIME`` is text):
+    what SQLAlchemy would send, computed once for a value every row of a batch shares."""
+    dialect = session.get_bind().dialect
+    process = column.type.dialect_impl(dialect).bind_processor(dialect)
+    return value if process is None else process(value)
+
+
+def _marks(mark: str, n: int) -> str:
+    """``(?, ?, ?)``: ``n`` parameter markers in parentheses."""
+    return f"({', '.join([mark] * n)})"
+
+
+def _insert_rows(session: Session, table: str, columns: Sequence[str], rows: list[tuple]) -> None:
+    """``rows`` into ``table`` in the session's transaction, :data:`ROWS_PER_INSERT` a statement.
+
+    A multi-row ``INSERT ... VALUES (...), (...)`` with the driver's own parameters, not an
+    ``executemany``: SQLite steps (and releases the GIL) once per statement instead of once
+    per row, and a thread that gives the GIL up a thousand times a batch waits for it as
+    often while the workers run; PostgreSQL gets one round trip per statement. The values
+    must be what the driver takes as they are (:func:`_bind_value` for the others).
+    """
+    conn, one = session.connection(), _marks(_placeholder(session), len(columns))
+    for i in range(0, len(rows), ROWS_PER_INSERT):
+        part = rows[i : i + ROWS_PER_INSERT]
+        sql = f"INSERT INTO {table} ({', '.join(columns)}) VALUES {', '.join([one] * len(part))}"
+        conn.exec_driver_sql(sql, tuple(v for row in part for v in row))
 
 
 def store_noise(

@@ -36,7 +36,7 @@ import time
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -135,6 +135,9 @@ class DeviceInfo:
         return cls(device.device_id, device.building_id, device.floor, device.nominal_rate_hz)
 
 
+DeviceT = TypeVar("DeviceT", Device, repository.TokenDevice)
+"""A device the checks read ``device_id``, ``building_id`` and ``floor`` of."""
+
 IngestNotify = Callable[[Device, Sequence[Frame]], None]
 """The app's ``notify_ingest``: called after commit with newly stored frames."""
 
@@ -176,6 +179,18 @@ def expand_ranges(runs: Iterable[Sequence[int]]) -> set[int]:
     return out
 
 
+@dataclass
+class CheckedBatch:
+    """Messages after :meth:`Ingestor.check_many`, waiting for :meth:`Ingestor.store_checked`."""
+
+    outcomes: list[IngestOutcome]
+    """One per message, in order; those refused already carry their ``error``."""
+    chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
+    noise: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
+    settled: set[int] = field(default_factory=set)
+    """Ids of the outcomes of committed noise windows (which list no seq)."""
+
+
 class Ingestor:
     """Checks, stores and announces messages of a message transport (module docstring).
 
@@ -204,8 +219,10 @@ class Ingestor:
         self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
         self._logged: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
-        self._devices: dict[str, tuple[tuple, Device]] = {}
+        self._devices: dict[str, repository.TokenDevice] = {}
         """Devices by token hash, reused while the store agrees (``devices_for_tokens``)."""
+        self._keys: dict[str, DataKey] = {}
+        """Parsed keys that passed :func:`parse_key` (a phone publishes on the same few)."""
         self.counts: Counter[str] = Counter()
         """Messages by outcome: ``stored``, ``duplicate``, ``conflict`` or the refusal's code."""
 
@@ -230,58 +247,79 @@ class Ingestor:
         :class:`~service.errors.ServiceUnavailable` (code ``unavailable``: send it
         again later, as the HTTP routes' 503 says), not logged as an ingest bug;
         what was committed before stays stored and is announced.
+
+        It is :meth:`check_many` then :meth:`store_checked`, which a transport may run
+        in two threads: one checks a batch while the other commits the one before.
         """
-        outcomes = [IngestOutcome(key=str(key), kind="?") for key, _, _ in messages]
-        fresh: dict[str, tuple[Device, list[Frame]]] = {}
-        noise_stored: set[int] = set()
+        return self.store_checked(self.check_many(messages))
+
+    def check_many(self, messages: Sequence[tuple[str, bytes, str | None]]) -> CheckedBatch:
+        """:meth:`handle_many`'s first half: every check of every message, nothing stored.
+
+        A refused message's outcome is final (counted, remembered, logged); the others
+        wait in the batch for :meth:`store_checked`. The chunks' payload hashes are
+        computed here, so that the thread that commits has less to do.
+        """
+        batch = CheckedBatch([IngestOutcome(key=str(key), kind="?") for key, _, _ in messages])
+        for kept in (self._devices, self._keys):
+            if len(kept) > DEVICES_KEPT:  # bounded: start afresh
+                kept.clear()
         try:
-            self._ingest(messages, outcomes, fresh, noise_stored)
+            with session_scope(self.sessions) as session:
+                devices = repository.devices_for_tokens(
+                    session, {t for _, _, t in messages if t}, self._devices
+                )
         except OperationalError as exc:
-            down = ServiceUnavailable(
-                f"the database is unavailable ({_reason(exc)}); the message was not stored: "
-                "send it again later"
-            )
-            for outcome in outcomes:
-                settled = outcome.accepted or outcome.duplicate or outcome.conflicting
-                if outcome.error is None and not settled and id(outcome) not in noise_stored:
-                    self._fail(outcome, down)
+            self._unavailable(batch, exc)
+            return batch
+        for outcome, (key, payload, token) in zip(batch.outcomes, messages, strict=True):
+            try:
+                device, frame = self._check(outcome, str(key), payload, token, devices)
+            except (ServiceError, ValueError) as exc:
+                self._fail(outcome, _refusal(exc))
+                continue
+            if frame.kind is FrameKind.CHUNK:
+                frame.payload_sha256()
+                batch.chunks.append((outcome, device, frame))
+            else:
+                batch.noise.append((outcome, device, frame))
+        return batch
+
+    def store_checked(self, batch: CheckedBatch) -> list[IngestOutcome]:
+        """:meth:`handle_many`'s second half: commit what :meth:`check_many` let through
+        (each noise window, then all chunks in one transaction), then tell the listeners;
+        the outcome of every message of the batch."""
+        fresh: dict[str, tuple[Device, list[Frame]]] = {}
+        try:
+            with session_scope(self.sessions) as session:
+                for outcome, device, frame in batch.noise:
+                    try:
+                        repository.store_noise(session, device.device_id, frame)
+                    except (ServiceError, ValueError) as exc:
+                        self._fail(outcome, _refusal(exc))
+                        continue
+                    batch.settled.add(id(outcome))
+                    fresh.setdefault(device.device_id, (device.device, []))[1].append(frame)
+                    self._count("stored")
+                if batch.chunks:
+                    self._store(session, batch.chunks, fresh)
+        except OperationalError as exc:
+            self._unavailable(batch, exc)
         if self.notify is not None:
             for device, frames in fresh.values():
                 self.notify(device, frames)
-        return outcomes
+        return batch.outcomes
 
-    def _ingest(
-        self,
-        messages: Sequence[tuple[str, bytes, str | None]],
-        outcomes: list[IngestOutcome],
-        fresh: dict[str, tuple[Device, list[Frame]]],
-        noise_stored: set[int],
-    ) -> None:
-        """:meth:`handle_many`'s work: fills in ``outcomes`` and ``fresh`` (committed frames)
-        and ``noise_stored`` (ids of the outcomes of committed noise windows)."""
-        chunks: list[tuple[IngestOutcome, Device, Frame]] = []
-        with session_scope(self.sessions) as session:
-            if len(self._devices) > DEVICES_KEPT:  # bounded: start afresh
-                self._devices.clear()
-            devices = repository.devices_for_tokens(
-                session, {t for _, _, t in messages if t}, self._devices
-            )
-            for outcome, (key, payload, token) in zip(outcomes, messages, strict=True):
-                try:
-                    device, frame = self._check(outcome, str(key), payload, token, devices)
-                    if frame.kind is FrameKind.CHUNK:
-                        chunks.append((outcome, device, frame))
-                        continue
-                    repository.store_noise(session, device.device_id, frame)
-                    noise_stored.add(id(outcome))
-                    fresh.setdefault(device.device_id, (device, []))[1].append(frame)
-                    self._count("stored")
-                except ServiceError as exc:
-                    self._fail(outcome, exc)
-                except ValueError as exc:  # a bug-free path raises ServiceErrors; be safe anyway
-                    self._fail(outcome, WireError(str(exc)))
-            if chunks:
-                self._store(session, chunks, fresh)
+    def _unavailable(self, batch: CheckedBatch, exc: OperationalError) -> None:
+        """The database is down: refuse every message of ``batch`` not refused or stored yet."""
+        down = ServiceUnavailable(
+            f"the database is unavailable ({_reason(exc)}); the message was not stored: "
+            "send it again later"
+        )
+        for outcome in batch.outcomes:
+            settled = outcome.accepted or outcome.duplicate or outcome.conflicting
+            if outcome.error is None and not settled and id(outcome) not in batch.settled:
+                self._fail(outcome, down)
 
     def _check(
         self,
@@ -289,13 +327,15 @@ class Ingestor:
         key: str,
         payload: bytes,
         token: str | None,
-        devices: dict[str, Device],
-    ) -> tuple[Device, Frame]:
+        devices: dict[str, repository.TokenDevice],
+    ) -> tuple[repository.TokenDevice, Frame]:
         """Every check of one message, in order: size, key, token, frame, stamps."""
         limit = self.settings.max_request_bytes
         if len(payload) > limit:
             raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {limit} bytes")
-        where = parse_key(key)
+        where = self._keys.get(key)
+        if where is None:
+            where = self._keys[key] = parse_key(key)
         outcome.kind = where.what
         outcome.device_id = where.device_id
         if where.what not in KINDS:
@@ -340,7 +380,7 @@ class Ingestor:
     def _store(
         self,
         session: Session,
-        chunks: list[tuple[IngestOutcome, Device, Frame]],
+        chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]],
         fresh: dict[str, tuple[Device, list[Frame]]],
     ) -> None:
         """Commit the checked chunks of a batch together and fill in their outcomes."""
@@ -354,23 +394,24 @@ class Ingestor:
                 self._fail(outcome, exc)
             return
         # a report lists its frames' outcomes in the order they were given
-        position = dict.fromkeys(by_device, 0)
+        outcomes = {device_id: iter(report.outcomes) for device_id, report in reports.items()}
+        counted: Counter[str] = Counter()
         for outcome, device, frame in chunks:
-            report = reports[device.device_id]
-            what = report.outcomes[position[device.device_id]]
-            position[device.device_id] += 1
+            what = next(outcomes[device.device_id])
             if what == "accepted":
                 outcome.accepted = [frame.seq]
-                fresh.setdefault(device.device_id, (device, []))[1].append(frame)
-                self._count("stored")
+                fresh.setdefault(device.device_id, (device.device, []))[1].append(frame)
+                counted["stored"] += 1
             elif what == "duplicate":
                 outcome.duplicate = [frame.seq]
-                self._count("duplicate")
+                counted["duplicate"] += 1
             else:
                 outcome.conflicting = [frame.seq]
-                self._count("conflict")
+                counted["conflict"] += 1
                 reason = f"seq {frame.seq} is stored with a different payload (kept)"
                 self._remember(device.device_id, outcome.kind, "conflict", reason, frame.seq)
+        with self._lock:
+            self.counts.update(counted)
 
     def _count(self, what: str) -> None:
         with self._lock:
@@ -380,7 +421,7 @@ class Ingestor:
         outcome.error = exc
         self._refused(outcome, exc)
 
-    def _authorise(self, where: DataKey, token: str | None, device: Device | None) -> Device:
+    def _authorise(self, where: DataKey, token: str | None, device: DeviceT | None) -> DeviceT:
         """The token's device (``device``, looked up by the caller), which must be the key's."""
         if not token:
             raise Unauthorized("the attachment must carry the device token", code="missing_token")
@@ -450,6 +491,12 @@ class Ingestor:
             "noise_stored": noise,
             "rejected": rejected,
         }
+
+
+def _refusal(exc: ServiceError | ValueError) -> ServiceError:
+    """What refuses a message: the check's error (a bug-free path raises ServiceErrors;
+    any other ValueError is taken as a broken frame, to be safe)."""
+    return exc if isinstance(exc, ServiceError) else WireError(str(exc))
 
 
 def _reason(exc: OperationalError) -> str:

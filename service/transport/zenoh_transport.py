@@ -10,14 +10,18 @@ Server (:class:`ZenohTransport`): a peer that listens on the settings'
 endpoints and declares
 
 - two subscribers, ``quaketag/v1/*/*/*/chunk`` and ``.../noise``, each with a
-  bounded FIFO channel (:data:`CHANNEL_CAPACITY` samples) drained by its own
-  thread into :meth:`Ingestor.handle_many`: every sample waiting in the channel
-  is taken at once and their chunks committed in one transaction (one fsync
-  for up to :data:`CHANNEL_CAPACITY` chunks, so the store keeps up with many
-  phones), each acknowledged through ``status`` only after that commit. A
-  full channel blocks zenoh's receive path, so a publisher using
-  ``CongestionControl.BLOCK`` slows down instead of losing data:
-  back-pressure from the database to the phone;
+  bounded FIFO channel (:data:`CHANNEL_CAPACITY` samples) and two threads, the
+  :meth:`Ingestor.handle_many` of a batch cut in two: the first takes every
+  sample waiting in the channel at once and checks them
+  (:meth:`Ingestor.check_many`), the second commits their chunks in one
+  transaction and then tells the listeners (:meth:`Ingestor.store_checked`;
+  one fsync for up to :data:`CHANNEL_CAPACITY` chunks, so the store keeps up
+  with many phones). The first checks the next batch while the second waits
+  for the database (at most :data:`CHECKED_AHEAD` batch ahead, batches
+  committed in the order received); a chunk is acknowledged through ``status``
+  only after its commit. A full channel blocks zenoh's receive path, so a
+  publisher using ``CongestionControl.BLOCK`` slows down instead of losing
+  data: back-pressure from the database to the phone;
 - a queryable ``quaketag/v1/*/*/*/status``: the query's attachment is the
   device token; the reply is the JSON of :meth:`Ingestor.status`, or a
   reply error with ``{"code", "detail"}`` for a bad key or token.
@@ -35,6 +39,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -51,6 +56,7 @@ from service.transport.base import (
     NOISE_SUBSCRIPTION,
     STATUS,
     STATUS_QUERYABLE,
+    CheckedBatch,
     DeliveryError,
     DeviceRef,
     Ingestor,
@@ -61,9 +67,16 @@ from service.wire import Frame
 
 log = logging.getLogger(__name__)
 
-CHANNEL_CAPACITY = 1024
+CHANNEL_CAPACITY = 4096
 """Samples a subscriber's FIFO channel holds before zenoh's receive path blocks; also the
-most messages one transaction stores."""
+most messages one transaction stores. A batch's fixed costs (the token and stored-seq
+queries, the commit's fsync) spread over up to 4,096 chunks (16 MiB of 1-s chunks at
+200 Hz): ``bench.ingest`` zenoh 1000 x 10 stored 14-16k chunks/s with it, 11-13k with
+1,024, on the 2-core machine at a 1-min load average of 1.2-1.9."""
+
+CHECKED_AHEAD = 1
+"""Batches checked and waiting while the one before is committed (then the checking thread,
+and behind it the channel and the publishers, wait)."""
 
 MATCH_TIMEOUT_S = 10.0
 """How long a sender waits for the service's subscriber before its first put."""
@@ -123,36 +136,62 @@ class ZenohTransport:
         self.session = zenoh.open(self.config)
         for key in (CHUNK_SUBSCRIPTION, NOISE_SUBSCRIPTION):
             sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.capacity))
-            thread = threading.Thread(
-                target=self._drain, args=(sub,), name=f"zenoh-{key.rsplit('/', 1)[1]}", daemon=True
-            )
+            checked: queue.Queue[CheckedBatch | None] = queue.Queue(maxsize=CHECKED_AHEAD)
+            what = key.rsplit("/", 1)[1]
             self._subscribers.append(sub)
-            self._threads.append(thread)
+            self._threads += [
+                threading.Thread(
+                    target=self._drain, args=(sub, checked), name=f"zenoh-{what}", daemon=True
+                ),
+                threading.Thread(
+                    target=self._commit, args=(checked,), name=f"zenoh-{what}-store", daemon=True
+                ),
+            ]
+        for thread in self._threads:
             thread.start()
         self._queryable = self.session.declare_queryable(STATUS_QUERYABLE, self._on_query)
         log.info(
             "zenoh: listening, subscribed to %s and %s", CHUNK_SUBSCRIPTION, NOISE_SUBSCRIPTION
         )
 
-    def _drain(self, subscriber) -> None:
-        # iteration ends when the subscriber is undeclared or the session closes
-        for sample in subscriber:
-            batch = [sample]
-            # what else is already waiting goes into the same transaction (one commit)
-            while len(batch) < self.capacity:
+    def _drain(self, subscriber, checked: queue.Queue) -> None:
+        """Take what the channel holds as one batch, check it, hand it to :meth:`_commit`."""
+        try:
+            # iteration ends when the subscriber is undeclared or the session closes
+            for sample in subscriber:
+                batch = [sample]
+                # what else is already waiting goes into the same transaction (one commit)
+                while len(batch) < self.capacity:
+                    try:
+                        more = subscriber.try_recv()
+                    except Exception:  # undeclared meanwhile: store what is in hand
+                        more = None
+                    if more is None:
+                        break
+                    batch.append(more)
+                messages = [
+                    (str(s.key_expr), s.payload.to_bytes(), _text(s.attachment)) for s in batch
+                ]
                 try:
-                    more = subscriber.try_recv()
-                except Exception:  # undeclared meanwhile: store what is in hand
-                    more = None
-                if more is None:
-                    break
-                batch.append(more)
-            messages = [(str(s.key_expr), s.payload.to_bytes(), _text(s.attachment)) for s in batch]
+                    # blocks while the batch before is still being committed: back-pressure
+                    checked.put(self.ingestor.check_many(messages))
+                except Exception:  # a bug must not stop the subscriber
+                    log.exception(
+                        "zenoh: checking %d message(s) (%s, ...) failed", len(batch), messages[0][0]
+                    )
+        finally:
+            checked.put(None)  # the committing thread ends after what is queued
+
+    def _commit(self, checked: queue.Queue) -> None:
+        """Commit the checked batches in order (:meth:`Ingestor.store_checked`) until the end."""
+        while (batch := checked.get()) is not None:
             try:
-                self.ingestor.handle_many(messages)
+                self.ingestor.store_checked(batch)
             except Exception:  # a bug must not stop the subscriber
                 log.exception(
-                    "zenoh: ingest of %d message(s) (%s, ...) failed", len(batch), messages[0][0]
+                    "zenoh: storing %d message(s) (%s, ...) failed",
+                    len(batch.outcomes),
+                    batch.outcomes[0].key,
                 )
 
     def _on_query(self, query) -> None:

@@ -92,6 +92,9 @@ class DeviceStream:
         if frame.seq < self.next_seq or frame.seq in self.pending or stale:
             self.late_chunks += 1
             return [], True
+        if frame.seq == self.next_seq and not self.pending:  # in order, nothing held
+            self._advance(frame, batch)
+            return [frame], False
         self.pending[frame.seq] = _Pending(frame, now_wall_s)
         ran = self._run_ready(batch)
         if self._over_bounds():
@@ -129,17 +132,21 @@ class DeviceStream:
         ran = []
         while self.next_seq in self.pending:
             frame = self.pending.pop(self.next_seq).frame
-            # the detector does not read latest_ns: it may run later, in a batch
-            self.latest_ns = (
-                frame.t_last_ns if self.latest_ns is None else max(self.latest_ns, frame.t_last_ns)
-            )
-            if batch is None:
-                self.detected(self.detector.process(frame.time_ns, frame.acc_m_s2))
-            else:
-                batch.hold(self, frame)
+            self._advance(frame, batch)
             ran.append(frame)
-            self.next_seq += 1
         return ran
+
+    def _advance(self, frame: Frame, batch: DetectionBatch | None) -> None:
+        """``frame``, the next seq, through the detector (now, or held in ``batch``)."""
+        # the detector does not read latest_ns: it may run later, in a batch
+        self.latest_ns = (
+            frame.t_last_ns if self.latest_ns is None else max(self.latest_ns, frame.t_last_ns)
+        )
+        if batch is None:
+            self.detected(self.detector.process(frame.time_ns, frame.acc_m_s2))
+        else:
+            batch.hold(self, frame)
+        self.next_seq = frame.seq + 1
 
     def detected(self, touched: list[Trigger]) -> None:
         """Record the triggers the detector started or ended in a chunk (its ``process``)."""

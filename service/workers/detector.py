@@ -222,7 +222,8 @@ def process_many(chunks: Sequence[tuple[StaLta, np.ndarray, np.ndarray]]) -> lis
     out: list[list[Trigger] | None] = [None] * len(chunks)
     groups: dict[tuple[float, float, int], list[int]] = {}
     for i, (det, t, acc) in enumerate(chunks):
-        n = np.shape(t)[0] if np.ndim(t) == 1 else -1
+        shape = np.shape(t)
+        n = shape[0] if len(shape) == 1 else -1
         if det.trigger is None and n > 0 and np.shape(acc) == (n, 3):
             if det.mean is None:  # as process does on a detector's first chunk
                 det.mean = np.asarray(acc[0], dtype=float).copy()
@@ -246,32 +247,41 @@ def _stacked(
 ) -> None:
     """:func:`process_many` for ``chunks[members]``: quiet detectors, chunks of ``n`` samples."""
     dets = [chunks[i][0] for i in members]
-    x = np.stack([chunks[i][2] for i in members]).astype(float)  # (k, n, 3)
-    mean = np.stack([d.mean for d in dets])
+    k = len(members)
+    # (k, n, 3) float64 in one call: each chunk converted as it is copied in
+    x = np.concatenate([chunks[i][2] for i in members], dtype=float).reshape(k, n, 3)
+    mean = np.array([d.mean for d in dets])
     m, _ = lfilter(  # as _ema, along axis 1
         [alpha_lta], [1.0, alpha_lta - 1.0], x, axis=1, zi=((1.0 - alpha_lta) * mean)[:, None]
     )
-    mean_prev = np.empty_like(x)
-    mean_prev[:, 0] = mean
-    mean_prev[:, 1:] = m[:, :-1]
-    cf = np.sum((x - mean_prev) ** 2, axis=2)
+    # x - (the mean before each sample), squared in place: _quiet_segment's cf, element for
+    # element, without its mean_prev copy and temporaries
+    dev = np.empty_like(x)
+    np.subtract(x[:, :1], mean[:, None], out=dev[:, :1])
+    np.subtract(x[:, 1:], m[:, :-1], out=dev[:, 1:])
+    np.square(dev, out=dev)
+    cf = np.sum(dev, axis=2)
     sta = _ema_rows(cf, alpha_sta, np.array([d.sta for d in dets]))
     lta = _ema_rows(cf, alpha_lta, np.array([d.lta for d in dets]))
-    floor = np.array([d._floor() for d in dets])
-    ratio = sta / np.maximum(lta, floor[:, None])
-    seen = np.array([d.seen for d in dets])[:, None] + np.arange(1, n + 1)
-    warm = np.array([[d.warmup_samples] for d in dets])
-    noisy = np.array([[d.noise_energy is not None] for d in dets])
-    level = np.array([[d.trigger_ratio] for d in dets])
-    hit = (((seen >= warm) | noisy) & (ratio >= level)).any(axis=1)
+    floor = np.array([d._floor() for d in dets])[:, None]
+    level = np.array([d.trigger_ratio for d in dets])[:, None]
+    above = sta / np.maximum(lta, floor) >= level
+    # sample j of a row is armed once the detector has seen warmup_samples (or has noise)
+    first_armed = np.array(
+        [0 if d.noise_energy is not None else d.warmup_samples - d.seen - 1 for d in dets]
+    )
+    if (first_armed > 0).any():
+        above &= np.arange(n) >= first_armed[:, None]
+    hit = above.any(axis=1).tolist()
     new_mean = m[:, -1].copy()  # not a view: it would keep all of m alive
+    sta_end, lta_end = sta[:, -1].tolist(), lta[:, -1].tolist()
     for row, i in enumerate(members):
-        det, t, acc = chunks[i]
+        det = dets[row]
         if hit[row]:
-            out[i] = det.process(t, acc)  # nothing of det was changed above but its mean
+            out[i] = det.process(chunks[i][1], chunks[i][2])  # only det's mean was set above
             continue
         det.mean = new_mean[row]
-        det.sta, det.lta = float(sta[row, -1]), float(lta[row, -1])
+        det.sta, det.lta = sta_end[row], lta_end[row]
         det.seen += n
         out[i] = []
 

@@ -46,10 +46,9 @@ an injected clock.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -110,7 +109,7 @@ class Workers:
         self.tick_s = tick_s
         self.buildings: dict[str, BuildingWorker] = {}
         self.counts: Counter[str] = Counter()
-        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
+        self._queue = Inbox(QUEUE_SIZE)
         self._thread: threading.Thread | None = None
         self._jobs: ThreadPoolExecutor | None = None
         self._stopping = threading.Event()
@@ -124,9 +123,7 @@ class Workers:
         if not frames:
             return
         item = ("data", DeviceInfo.of(device), list(frames))
-        try:
-            self._queue.put(item, timeout=QUEUE_PUT_TIMEOUT_S)
-        except queue.Full:
+        if not self._queue.put(item, timeout=QUEUE_PUT_TIMEOUT_S):
             self.counts["dropped"] += 1
             log.warning(
                 "worker queue full: %d frame(s) of %s skip detection (they are stored)",
@@ -226,14 +223,8 @@ class Workers:
             self._idle.wait(timeout=self.tick_s)
 
     def _take_all(self) -> list[tuple]:
-        """Every message queued now (at most :data:`QUEUE_SIZE` more arrive meanwhile)."""
-        items = []
-        for _ in range(QUEUE_SIZE):
-            try:
-                items.append(self._queue.get_nowait())
-            except queue.Empty:
-                break
-        return items
+        """Every message queued now."""
+        return self._queue.take_all()
 
     def drain(self) -> None:
         """Synchronous mode: handle every queued message now."""
@@ -449,6 +440,44 @@ class Workers:
                 )
                 self.chain_executor = None
         return self.assess_fn(reading, config)
+
+
+class Inbox:
+    """The worker thread's bounded FIFO: what :class:`queue.Queue` does for it, cheaper.
+
+    The worker thread does not wait on it (it wakes on its tick and takes everything,
+    :meth:`take_all`), so a put is a ``deque.append`` (atomic, no lock, no wake-up) while
+    there is room: ingest puts one message per device and batch, and a ``Queue``'s lock
+    and condition were a tenth of the workers' cost per chunk. Only a put that finds it
+    full waits, on a condition that :meth:`take_all` notifies. Concurrent puts may take it
+    a few messages past ``size`` (one per putting thread at most).
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: deque[tuple] = deque()
+        self._room = threading.Condition()
+
+    def put(self, item: tuple, timeout: float | None = None) -> bool:
+        """Append ``item``, waiting up to ``timeout`` (``None``: as long as it takes) for
+        room; False if there was none in time (``item`` was not put)."""
+        if len(self._items) >= self.size:
+            with self._room:
+                if not self._room.wait_for(lambda: len(self._items) < self.size, timeout):
+                    return False
+        self._items.append(item)
+        return True
+
+    def take_all(self) -> list[tuple]:
+        """Every message put so far, oldest first; wakes the puts waiting for room."""
+        items = [self._items.popleft() for _ in range(len(self._items))]
+        if items:
+            with self._room:
+                self._room.notify_all()
+        return items
+
+    def empty(self) -> bool:
+        return not self._items
 
 
 class _StorePort:

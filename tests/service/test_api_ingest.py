@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
@@ -63,6 +65,32 @@ def test_chunks_are_stored_as_sent(client, sessions, tokens, form):
         assert np.array_equal(time_ns, frame.time_ns)
         assert np.array_equal(acc, frame.acc_m_s2)
         assert (row.t_first_ns, row.t_last_ns) == (int(frame.time_ns[0]), int(frame.time_ns[-1]))
+
+
+def test_a_batch_is_stored_column_for_column_as_the_orm_reads_it(sessions, tokens, monkeypatch):
+    # the store writes rows with the driver's own multi-row INSERTs: what the ORM reads back,
+    # and what a query on received_at finds, must be what it was given; three statements here
+    monkeypatch.setattr(repository, "ROWS_PER_INSERT", 4)
+    frames = {A: [make_frame(A, s, n=20) for s in range(7)], B: [make_frame(B, 3, n=30)]}
+    when = datetime(2027, 1, 2, 3, 4, 5, 678901, tzinfo=UTC)
+    with sessions() as session:
+        reports = repository.store_chunks_of_devices(session, frames, received_at=when)
+    assert {d: r.accepted for d, r in reports.items()} == {A: list(range(7)), B: [3]}
+    with sessions() as session:
+        rows = session.scalars(
+            select(Chunk).where(Chunk.received_at == when).order_by(Chunk.device_id, Chunk.seq)
+        ).all()
+    sent = [*frames[A], *frames[B]]
+    assert [(r.device_id, r.seq) for r in rows] == [(f.device_id, f.seq) for f in sent]
+    for row, frame in zip(rows, sent, strict=True):
+        assert row.received_at == when
+        assert (row.t_first_ns, row.t_last_ns, row.n_samples) == (
+            int(frame.time_ns[0]),
+            int(frame.time_ns[-1]),
+            frame.n,
+        )
+        assert row.payload == frame.payload()
+        assert row.payload_sha256 == hashlib.sha256(row.payload).hexdigest()
 
 
 def test_resend_is_a_duplicate_and_a_changed_payload_is_rejected(client, sessions, tokens):
@@ -385,14 +413,19 @@ def test_a_concurrent_insert_of_the_same_seq_is_resolved(sessions, tokens):
     other = sessions()
     raced = []
 
-    def race(state):
-        if state.is_insert and not raced:
+    def race(_conn, _cursor, statement, *_args):
+        # the store's INSERT of the chunks, however it is sent (driver SQL included)
+        if statement.startswith("INSERT INTO chunks") and not raced:
             raced.append(True)
             repository.store_chunks(other, A, [frame, make_frame(A, 5, seed=99)])
 
-    with sessions() as session:
-        event.listen(session, "do_orm_execute", race)
-        report = repository.store_chunks(session, A, [frame, forged])
+    engine = sessions.kw["bind"]
+    event.listen(engine, "before_cursor_execute", race)
+    try:
+        with sessions() as session:
+            report = repository.store_chunks(session, A, [frame, forged])
+    finally:
+        event.remove(engine, "before_cursor_execute", race)
     other.close()
     assert raced
     assert report.accepted == []
