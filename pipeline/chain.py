@@ -43,18 +43,20 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import binary_dilation
 
-from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, slip, sync
+from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, shear, slip, sync
 from pipeline.denoise import denoise_modwpt
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
 the phones' own clocks (:func:`pipeline.sync.estimate_clock_offsets`); the band's
 bootstrap draws only phones the consensus kept; a non-green placard resting on a floor
-where a phone was outvoted through much of the shaking is ``unknown`` (``tag``)."""
+where a phone was outvoted through much of the shaking is ``unknown`` (``tag``). 4: step 5b
+restores the band under the high-pass from the story shear (:mod:`pipeline.shear`), and the
+band's bootstrap drops a floor a draw leaves short of the coverage rule."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -87,6 +89,12 @@ DEFAULT_CONFIG: dict = {
         "band_level": 0.9,
         "band_replicates": 40,
         "band_seed": 0,
+        # step 5b: the band under the high-pass from the story shear (pipeline/shear.py)
+        "restore_low_band": True,
+        "flow_fraction": shear.FLOW_FRACTION,
+        "restore_min_r2": shear.MIN_R2,
+        "restore_min_plastic_cut": shear.MIN_PLASTIC_CUT,
+        "restore_min_ductility": shear.MIN_APPARENT_DUCTILITY,
     },
     "tag": {
         "limits": DEFAULT_DRIFT_LIMITS,
@@ -246,15 +254,32 @@ def assess(
 
     floor_info, measured = _floor_coverage(fused, bridge_reports, has_data, window, fs, cfg)
     with clock("integrate"):
-        disp, corner = _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg)
+        corner = None
+        if measured.any():
+            corner = _highpass_corner(floor_acc[:, measured], window, fs, cfg)
+        filled, restored = _floor_displacements(
+            floor_acc, measured, window, fs, corner, heights, cfg, floor_info
+        )
     with clock("drift"):
-        filled = drift.fill_missing_floors(disp, measured, heights)
         idr = drift.story_drift_ratios(filled.disp_m, heights)
         peak = drift.peak_abs(idr)
         band = _bootstrap_band(
-            live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
+            live,
+            acc,
+            usable,
+            floors,
+            noise_var,
+            measured,
+            window,
+            fs,
+            heights,
+            cfg,
+            corner,
+            like=restored,
         )
-        band = _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg)
+        band = _widen_for_corner(
+            band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=restored
+        )
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
         contested = _contested_floors(live, window, cfg)
         tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg, contested)
@@ -292,6 +317,7 @@ def assess(
                 "duration_s": round(window.duration_s, 3),
             },
             "highpass_corner_hz": None if corner is None else round(corner, 4),
+            "low_band_restored": _restoration_provenance(restored),
             "phones": [_phone_provenance(p) for p in phones],
             "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
             "floors": floor_info,
@@ -603,10 +629,7 @@ def _floor_coverage(fused, reports, has_data, window, fs, cfg):
                     "unbridged_s_in_window": round(unbridged, 3),
                 }
             )
-            ok = (
-                observed >= cfg["drift"]["min_observed_fraction"]
-                and unbridged <= cfg["drift"]["max_unbridged_s"]
-            )
+            ok = _covered(observed, unbridged, cfg)
             measured[f] = ok
             entry["status"] = (
                 "measured"
@@ -621,6 +644,14 @@ def _floor_coverage(fused, reports, has_data, window, fs, cfg):
     return info, measured
 
 
+def _covered(observed_fraction: float, unbridged_s: float, cfg: dict) -> bool:
+    """A floor is measured if enough of the window was observed and the rest bridged."""
+    return (
+        observed_fraction >= cfg["drift"]["min_observed_fraction"]
+        and unbridged_s <= cfg["drift"]["max_unbridged_s"]
+    )
+
+
 def _unbridged_in_window(report: bridge.BridgeReport, window) -> float:
     """Seconds of the shaking window the bridge had to fill without a velocity constraint."""
     total = 0
@@ -629,18 +660,73 @@ def _unbridged_in_window(report: bridge.BridgeReport, window) -> float:
     return total / window.fs
 
 
-def _integrate_floors(floor_acc, measured, window, fs, floor_info, cfg):
-    """Step 5 on every measured floor: the building's high-pass, ZUPT integration."""
-    disp = np.full((window.end - window.start, floor_acc.shape[1]), np.nan)
-    cols = np.flatnonzero(measured)
-    corner = None
+def _floor_displacements(
+    floor_acc, ok, window, fs, corner, heights, cfg, floor_info=None, like=None
+):
+    """Steps 5-6 on the floors in ``ok``: every floor's displacement over the window.
+
+    The high-passed ZUPT integration (step 5), the band under the high-pass restored
+    from the story shear where ``drift.restore_low_band`` is on (step 5b,
+    :mod:`pipeline.shear`; each story's restored drift is carried up to the floors
+    above it), and floors without data filled over height (step 6, seed §5.2.4).
+    Returns the :class:`drift.FloorDisplacements` and the :class:`shear.Restored`
+    (None when nothing was restored). With ``floor_info`` each measured floor's
+    entry gets the velocity the ZUPT removed. With ``like`` (the estimate's
+    restoration) the band's recomputations make the estimate's choices per story.
+    """
+    cols = np.flatnonzero(ok)
+    n = window.end - window.start
+    disp = np.full((n, ok.size), np.nan)
+    vel = np.full((n, ok.size), np.nan)
     if cols.size:
-        corner = _highpass_corner(floor_acc[:, cols], window, fs, cfg)
         result = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner)
-        disp[:, cols] = result.disp_m
-        for c, v in zip(cols, np.atleast_1d(result.terminal_velocity_m_s), strict=True):
-            floor_info[c]["zupt_terminal_velocity_m_s"] = round(float(v), 5)
-    return disp, corner
+        disp[:, cols], vel[:, cols] = result.disp_m, result.vel_m_s
+        if floor_info is not None:
+            for c, v in zip(cols, np.atleast_1d(result.terminal_velocity_m_s), strict=True):
+                floor_info[c]["zupt_terminal_velocity_m_s"] = round(float(v), 5)
+    filled = drift.fill_missing_floors(disp, ok, heights)
+    params = cfg["drift"]
+    if corner is None or not params["restore_low_band"] or cols.size < 2:
+        return filled, None
+    # the same spline over height fills the accelerations and velocities of empty floors
+    acc = drift.fill_missing_floors(floor_acc[window.start : window.end], ok, heights).disp_m
+    vel = drift.fill_missing_floors(vel, ok, heights).disp_m
+    story = np.diff(filled.disp_m, axis=1)
+    restored = shear.restore_low_band(
+        story,
+        np.diff(vel, axis=1),
+        acc,
+        fs,
+        corner,
+        flow_fraction=params["flow_fraction"],
+        min_r2=params["restore_min_r2"],
+        min_plastic_cut=params["restore_min_plastic_cut"],
+        min_ductility=params["restore_min_ductility"],
+        like=like,
+    )
+    added = np.nan_to_num(restored.drift_m - story)
+    moved = filled.disp_m.copy()
+    moved[:, 1:] += np.cumsum(added, axis=1)
+    return drift.FloorDisplacements(disp_m=moved, floor_source=filled.floor_source), restored
+
+
+def _rounded(x: float, digits: int = 4) -> float | None:
+    return None if np.isnan(x) else round(float(x), digits)
+
+
+def _restoration_provenance(restored: shear.Restored | None) -> list[dict] | None:
+    if restored is None:
+        return None
+    return [
+        {
+            "story": k + 1,
+            "applied": bool(restored.applied[k]),
+            "r2": _rounded(restored.r2[k]),
+            "flow_intervals": int(restored.flow_intervals[k]),
+            "apparent_ductility": _rounded(restored.apparent_ductility[k]),
+        }
+        for k in range(restored.applied.size)
+    ]
 
 
 def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
@@ -677,7 +763,7 @@ drawn by the band's bootstrap."""
 
 
 def _bootstrap_band(
-    live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner
+    live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner, like=None
 ):
     """Per-story (low, high) of the peak drift over phone resamples and clock jitter.
 
@@ -686,8 +772,9 @@ def _bootstrap_band(
     are left out, unless that leaves none), jitters every phone's clock by its
     offset sd, fuses by the inverse-variance
     mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
-    cheap enough to repeat), bridges (without the neighbours' shape) and
-    integrates as the estimate does. The band is the replicate quantiles
+    cheap enough to repeat), bridges (without the neighbours' shape), drops a
+    floor the draw left short of the estimate's coverage rule (:func:`_covered`),
+    and integrates as the estimate does. The band is the replicate quantiles
     re-centred on the replicates' median, so the fusion difference does not
     shift it.
     """
@@ -729,19 +816,17 @@ def _bootstrap_band(
             mean = np.where(
                 observed, (wts * np.nan_to_num(a)).sum(axis=1) / np.maximum(total, 1e-300), 0.0
             )
-            floor_acc[:, f], _ = bridge.bridge_floor(
+            floor_acc[:, f], report = bridge.bridge_floor(
                 mean, observed, a, u, fs, max_bridge_s=cfg["bridge"]["max_bridge_s"]
             )
-            if not observed[w].any():
+            # a draw that left the floor too little (say, one sliding phone three
+            # times) is a floor without data, as it would be for the estimate
+            unbridged = _unbridged_in_window(report, window)
+            if not _covered(float(observed[w].mean()), unbridged, cfg):
                 ok[f] = False
-        disp = np.full((window.end - window.start, heights.size + 1), np.nan)
-        cols = np.flatnonzero(ok)
-        if cols.size < 2:
+        if ok.sum() < 2:
             continue
-        disp[:, cols] = integrate.integrate_zupt(
-            floor_acc[:, cols], fs, window, highpass_hz=corner
-        ).disp_m
-        filled = drift.fill_missing_floors(disp, ok, heights)
+        filled, _ = _floor_displacements(floor_acc, ok, window, fs, corner, heights, cfg, like=like)
         peaks[b] = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
     level = params["band_level"]
     lo_q, hi_q = (1 - level) / 2, 1 - (1 - level) / 2
@@ -753,7 +838,7 @@ def _bootstrap_band(
     return low, high
 
 
-def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg):
+def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=None):
     """Add the high-pass's own uncertainty to the band (offsets from the estimate).
 
     The corner trades noise against low-frequency drift (a yielded story's
@@ -763,15 +848,12 @@ def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corn
     """
     if corner is None or band is None or measured.sum() < 2:
         return band
-    cols = np.flatnonzero(measured)
-    disp = np.full((window.end - window.start, heights.size + 1), np.nan)
     softer_corner = max(
         cfg["integrate"]["band_corner_fraction"] * corner, integrate.CORNER_BOUNDS_HZ[0]
     )
-    disp[:, cols] = integrate.integrate_zupt(
-        floor_acc[:, cols], fs, window, highpass_hz=softer_corner
-    ).disp_m
-    filled = drift.fill_missing_floors(disp, measured, heights)
+    filled, _ = _floor_displacements(
+        floor_acc, measured, window, fs, softer_corner, heights, cfg, like=like
+    )
     softer = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights)) - peak
     low, high = band
     with np.errstate(invalid="ignore"):

@@ -141,7 +141,7 @@ def integrate_zupt(
             raise ValueError(f"high-pass corner {highpass_hz} Hz must lie in (0, {fs / 2})")
         pad = round(1.5 * HIGHPASS_ORDER / highpass_hz * fs)
         widths = [(pad, pad)] + [(0, 0)] * (acc.ndim - 1)
-        acc = _butter_highpass(np.pad(acc, widths), fs, highpass_hz)
+        acc = highpass_zero_phase(np.pad(acc, widths), fs, highpass_hz)
     dt = 1.0 / fs
     vel = cumulative_trapezoid(acc, dx=dt, axis=0, initial=0.0)
     terminal = vel[-1].copy()
@@ -235,7 +235,7 @@ def _octave_smooth(freqs: np.ndarray, amp: np.ndarray, width_octaves: float) -> 
     return (cum[hi] - cum[lo]) / np.maximum(hi - lo, 1)
 
 
-def _butter_highpass(x: np.ndarray, fs: float, corner_hz: float) -> np.ndarray:
+def highpass_zero_phase(x: np.ndarray, fs: float, corner_hz: float) -> np.ndarray:
     """Zero-phase (forward-backward) Butterworth high-pass along axis 0."""
     if not 0 < corner_hz < fs / 2:
         raise ValueError(f"high-pass corner {corner_hz} Hz must lie in (0, {fs / 2})")

@@ -33,10 +33,15 @@ def build(tmp_path, *, skip=(), pga=3.0, seed=5, per_floor=MIX):
 
 
 @pytest.fixture(scope="module")
-def full(tmp_path_factory):
-    # 1.5 m/s^2 keeps the frame near elastic: its residual drift is small, and the
-    # high-pass the noise forces on the chain does not bias the peak (see pipeline.integrate)
-    folder, truth = build(tmp_path_factory.mktemp("full"), pga=1.5)
+def full_folder(tmp_path_factory):
+    # 1.5 m/s^2 keeps the frame near elastic (its top story just past yield): its
+    # residual drift is small
+    return build(tmp_path_factory.mktemp("full"), pga=1.5)
+
+
+@pytest.fixture(scope="module")
+def full(full_folder):
+    folder, truth = full_folder
     return assess_folder(folder), truth
 
 
@@ -61,15 +66,29 @@ def test_result_follows_the_contract(full):
 def test_drift_is_close_to_the_truth(full):
     """Three phones a floor, one of them a bare phone that slides: peak IDR within 15 %.
 
-    Measured -10 %, -2 %, -13 %: the high-pass at half the first mode (which
-    the noise forces, pipeline.integrate) takes a little low-frequency drift
-    with it; bench/assess measures the trade-off over 27 buildings.
+    Measured 0 %, -1 %, -6 % (-10 %, -2 %, -13 % with the high-pass alone, see the
+    next test); bench/assess measures the chain over 27 buildings.
     """
     result, truth = full
     est = np.array([s["peak_idr"] for s in result["stories"]])
     true = np.array([s["peak_idr"] for s in truth["stories"]])
     assert np.all(np.abs(est - true) <= 0.15 * true), (est, true)
     assert result["tag"] == truth["tag"]
+
+
+def test_the_restored_low_band_brings_every_story_closer_to_the_truth(full, full_folder):
+    """Step 5b (pipeline/shear.py) against the high-pass alone on the same folder."""
+    result, truth = full
+    folder, _ = full_folder
+    plain = assess_folder(folder, {"drift": {"restore_low_band": False}})
+    true = np.array([s["peak_idr"] for s in truth["stories"]])
+    restored = np.array([s["peak_idr"] for s in result["stories"]])
+    high_passed = np.array([s["peak_idr"] for s in plain["stories"]])
+    assert np.all(np.abs(restored - true) < np.abs(high_passed - true))
+    provenance = result["provenance"]["low_band_restored"]
+    assert [s["story"] for s in provenance] == [1, 2, 3]
+    assert all(s["applied"] and s["r2"] > 0.9 for s in provenance)
+    assert plain["provenance"]["low_band_restored"] is None
 
 
 def test_clock_offsets_are_recovered(full):
