@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 from scipy.ndimage import binary_dilation
 
 from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, shear, slip, sync
@@ -55,8 +56,9 @@ floor consensus weighs phones equally and drops windows of persistent disagreeme
 the phones' own clocks (:func:`pipeline.sync.estimate_clock_offsets`); the band's
 bootstrap draws only phones the consensus kept; a non-green placard resting on a floor
 where a phone was outvoted through much of the shaking is ``unknown`` (``tag``). 4: step 5b
-restores the band under the high-pass from the story shear (:mod:`pipeline.shear`), and the
-band's bootstrap drops a floor a draw leaves short of the coverage rule."""
+restores the band under the high-pass from the story shear (:mod:`pipeline.shear`), the
+band's bootstrap drops a floor a draw leaves short of the coverage rule, and the band adds a
+calibrated model error (``drift.model_error_fraction``)."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -89,6 +91,8 @@ DEFAULT_CONFIG: dict = {
         "band_level": 0.9,
         "band_replicates": 40,
         "band_seed": 0,
+        # relative sd of the error the bootstrap cannot see (_with_model_error)
+        "model_error_fraction": 0.10,
         # step 5b: the band under the high-pass from the story shear (pipeline/shear.py)
         "restore_low_band": True,
         "flow_fraction": shear.FLOW_FRACTION,
@@ -280,6 +284,7 @@ def assess(
         band = _widen_for_corner(
             band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=restored
         )
+        band = _with_model_error(band, peak, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
         contested = _contested_floors(live, window, cfg)
         tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg, contested)
@@ -858,6 +863,27 @@ def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corn
     low, high = band
     with np.errstate(invalid="ignore"):
         return np.fmin(low, softer), np.fmax(high, softer)
+
+
+def _with_model_error(band, peak, cfg):
+    """Add, in quadrature, the error that resampling the phones cannot see.
+
+    The bootstrap draws phones and clocks; it cannot see what every phone of a floor
+    shares, nor the model's own error: the phones' scale errors (0.8-2.2 % each,
+    seed Eq. 3-11), whose floor average moves u_k against u_(k-1) by many times the
+    story's drift in a tall building; the building's time base between floors; the
+    equal floor masses of step 5b. ``drift.model_error_fraction`` is that error's
+    relative sd, calibrated on bench/assess.py: 0.10 makes the 90 % band hold 89.8 %
+    of its 177 stories' true peaks (75.7 % without), and does not change a
+    building's placard there.
+    """
+    fraction = cfg["drift"]["model_error_fraction"]
+    if band is None or not fraction:
+        return band
+    z = float(stats.norm.ppf(0.5 + cfg["drift"]["band_level"] / 2))
+    extra = z * fraction * peak
+    low, high = band
+    return -np.hypot(low, extra), np.hypot(high, extra)
 
 
 def _shift(x: np.ndarray, samples: float) -> np.ndarray:

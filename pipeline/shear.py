@@ -157,12 +157,14 @@ def restore_low_band(
         if like is not None and not like.applied[k]:
             continue
         push = -_smoothed(s, fs, corner_hz)  # the restoring force: along the drift
-        ramps = _plastic_ramps(push, v, fs, flow_fraction)
+        may_flow = like is None or like.flow_intervals[k] > 0
+        ramps = _plastic_ramps(push, v, fs, flow_fraction) if may_flow else np.zeros((d.size, 0))
         filtered = _highpass_like_step5(np.column_stack([s[:, None], ramps]), fs, corner_hz)
         elastic = np.column_stack([filtered[:, 0], v])
         coef, r2[k] = _fit(elastic, d)
-        ductility[k] = _apparent_ductility(d, push, elastic)
-        if ramps.shape[1] and (like is None or like.flow_intervals[k]):
+        if like is None:
+            ductility[k] = _apparent_ductility(d, push, elastic)
+        if ramps.shape[1]:
             coef_p, r2_p = _fit(np.column_stack([elastic, filtered[:, 1:]]), d, ramps.shape[1])
             # it flowed if its drift outgrew its force and the plastic terms explain a
             # real share of what the elastic fit leaves

@@ -7,6 +7,7 @@ import pytest
 
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
+from pipeline import chain
 from pipeline.chain import CONFIG_VERSION, assess_folder, merge_config, slip_mask_rows
 from pipeline.io import read_recording
 from service.cli import main
@@ -217,3 +218,16 @@ def test_a_placard_resting_on_a_contested_floor_is_not_posted():
         p.consensus_bad[:100] = True  # before the shaking: does not count
         phones.append(p)
     assert _contested_floors(phones, window, cfg) == {1: 1}
+
+
+def test_the_model_error_joins_the_bootstrap_band_in_quadrature():
+    cfg = merge_config({"drift": {"model_error_fraction": 0.1, "band_level": 0.9}})
+    peak = np.array([0.01, 0.02])
+    bootstrap = (np.array([0.0, -0.003]), np.array([0.0, 0.004]))
+    low, high = chain._with_model_error(bootstrap, peak, cfg)
+    z = 1.6448536269514722  # the normal's 95th percentile: a two-sided 90 % band
+    np.testing.assert_allclose(high, [z * 0.001, np.hypot(0.004, z * 0.002)])
+    np.testing.assert_allclose(low, [-z * 0.001, -np.hypot(0.003, z * 0.002)])
+    off = merge_config({"drift": {"model_error_fraction": 0.0}})
+    band = (np.array([-0.001]), np.array([0.002]))
+    assert chain._with_model_error(band, np.array([0.01]), off) is band
