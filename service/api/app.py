@@ -4,10 +4,14 @@ The app does not migrate the database: ``quaketag serve`` runs
 :func:`service.migrations.upgrade` first, and ``/readyz`` stays 503 until the
 schema is at the migrations' head. Ingest listeners (the per-building
 workers) receive every newly stored chunk and noise window after its commit.
+The chunks of concurrent ingest requests are committed together by the
+app's :class:`~service.store.group_commit.GroupCommitter` (``group_commit``),
+which the app's shutdown drains.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from collections.abc import AsyncIterator, Callable, Sequence
@@ -24,6 +28,7 @@ from service.errors import PayloadTooLarge, install_exception_handlers
 from service.ratelimit import EnrollmentThrottle, RateLimiter
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
+from service.store.group_commit import GroupCommitter
 from service.store.models import Device
 from service.wire import ChunkBatchJSON, Frame, NoiseJSON
 
@@ -32,9 +37,10 @@ log = logging.getLogger(__name__)
 IngestListener = Callable[[Device, Sequence[Frame]], None]
 """Called after commit with the device and its newly stored frames (chunks, or one noise).
 
-It runs in the request's worker thread and must return quickly (hand the
-frames to a queue); an exception is logged and does not change the answer,
-since the data is already stored.
+It runs in the thread that committed (the group committer's for HTTP chunks,
+the request's for noise, the transport's over zenoh) and must return quickly
+(hand the frames to a queue); an exception is logged and does not change the
+answer, since the data is already stored.
 """
 
 API_VERSION = "1"
@@ -58,6 +64,8 @@ def create_app(
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         yield
+        # the requests still queued are committed (or refused) before the engine goes
+        await asyncio.to_thread(_app.state.group_commit.close)
         if own_engine:
             engine.dispose()
 
@@ -86,6 +94,7 @@ def create_app(
         alert_interval_s=settings.enroll_alert_interval_s,
     )
     app.state.notify_ingest = lambda device, frames: _notify(app, device, frames)
+    app.state.group_commit = GroupCommitter(app.state.sessions, app.state.notify_ingest)
 
     install_exception_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)

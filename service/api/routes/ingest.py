@@ -8,14 +8,24 @@ out of range, another device's id) refuses the request with a 4xx and
 stores nothing. Chunks that pass are stored once per ``(device_id, seq)``
 and committed before the answer; the answer says which were new, which
 were identical resends, and which conflicted with a stored payload.
+
+The chunks of requests that arrive together are committed together
+(:class:`~service.store.group_commit.GroupCommitter`, the app's
+``group_commit``): one transaction, one fsync, for all of them, each request
+answered after that commit with its own outcome. The checks run in the
+threadpool before the request is queued; the handler then awaits its commit
+without holding a thread or a database connection.
 """
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Request
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy.orm import Session
 
 from service import wire
 from service.api.deps import BodyDep, DeviceDep, NowNsDep, SessionDep, SettingsDep
@@ -24,6 +34,7 @@ from service.errors import Forbidden, TooManyRequests, UnsupportedMediaType, Wir
 from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store import repository
+from service.store.group_commit import GroupCommitter
 from service.store.models import Device
 from service.wire import Frame, FrameKind
 
@@ -118,7 +129,7 @@ def _notify(request: Request, device: Device, frames: Sequence[Frame]) -> None:
     openapi_extra=_body_doc("ChunkBatchJSON", "concatenated chunk frames (kind 1)"),
     responses=_ERRORS,
 )
-def ingest_chunks(
+async def ingest_chunks(
     request: Request,
     device: DeviceDep,
     body: BodyDep,
@@ -127,6 +138,35 @@ def ingest_chunks(
     now_ns: NowNsDep,
     content_type: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> IngestResult:
+    frames = await run_in_threadpool(
+        _checked_chunks, request, device, body, session, settings, now_ns, content_type
+    )
+    committer: GroupCommitter = request.app.state.group_commit
+    # committed (and the listeners told) when it resolves; the database's error otherwise
+    report = await asyncio.wrap_future(committer.submit(device, frames))
+    return IngestResult(
+        device_id=device.device_id,
+        accepted=report.accepted,
+        duplicate=report.duplicate,
+        rejected=[RejectedSeq(seq=r.seq, reason=r.reason) for r in report.rejected],
+    )
+
+
+def _checked_chunks(
+    request: Request,
+    device: Device,
+    body: bytes,
+    session: Session,
+    settings: Settings,
+    now_ns: int,
+    content_type: str | None,
+) -> list[Frame]:
+    """The request's chunks after every check and the rate limit (a 4xx raises: nothing
+    is queued), their payloads hashed here rather than in the committer's one thread
+    (as ``Ingestor.check_many`` does). Ends the session the token was looked up in, so
+    the request holds no pooled connection while it waits for the committer, which
+    needs one."""
+    session.close()
     if _media_type(content_type) == JSON_MEDIA_TYPE:
         frames = wire.decode_json_chunks(
             body,
@@ -141,14 +181,9 @@ def ingest_chunks(
         )
     _check_frames(frames, FrameKind.CHUNK, device, settings, now_ns)
     _rate_limit(request, device, len(frames))
-    report = repository.store_chunks(session, device.device_id, frames)
-    _notify(request, device, report.accepted_frames)
-    return IngestResult(
-        device_id=device.device_id,
-        accepted=report.accepted,
-        duplicate=report.duplicate,
-        rejected=[RejectedSeq(seq=r.seq, reason=r.reason) for r in report.rejected],
-    )
+    for frame in frames:
+        frame.payload_sha256()
+    return list(frames)
 
 
 @router.post(
