@@ -19,7 +19,8 @@
 finishes its requests, the zenoh subscribers are undeclared and their
 threads finish the sample in hand, the workers handle what is queued and the
 assessment in progress, the pool and the engine are closed. :func:`run` does
-that on SIGINT or SIGTERM and returns 0.
+that on SIGINT or SIGTERM and returns 0; until then it keeps glibc's malloc from
+holding freed memory (:class:`MallocTrim`), so the RSS follows what the service holds.
 """
 
 from __future__ import annotations
@@ -47,6 +48,59 @@ from service.workers.manager import Workers
 log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 30.0
+
+MALLOC_MMAP_THRESHOLD_BYTES = 1 << 20
+"""glibc's malloc serves blocks of this size and larger from their own ``mmap``, unmapped
+when freed (:class:`MallocTrim`)."""
+MALLOC_TRIM_THRESHOLD_BYTES = 4 << 20
+"""Free memory at the top of a malloc heap beyond this is returned to the OS at once."""
+MALLOC_TRIM_EVERY_S = 5.0
+"""Interval of ``malloc_trim``, which returns the free pages inside the heaps too."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc <malloc.h>
+
+
+class MallocTrim:
+    """Keep the process's RSS to what it holds, on glibc (elsewhere it does nothing).
+
+    The ingest threads allocate and free a batch's chunks, frames and statements every
+    batch (up to 4,096 chunks at once after a stall). glibc keeps what they free in the
+    threads' arenas, resident, and raises its mmap and trim thresholds to the largest
+    block freed so far (up to 32 and 64 MiB): ``bench.soak`` zenoh 1000 phones swung by
+    20-40 MiB of such free memory from sample to sample. :meth:`fix_thresholds` sets
+    both thresholds once (which turns the raising off), so a large block goes back to
+    the OS when freed; :meth:`maybe_trim`, called from the serve's idle loop, runs
+    ``malloc_trim(0)`` every :data:`MALLOC_TRIM_EVERY_S`, which also returns the free
+    pages between live blocks (a few milliseconds each time).
+    """
+
+    def __init__(self, clock=time.monotonic) -> None:
+        import ctypes
+
+        self.clock = clock
+        self.last_s = -float("inf")
+        try:
+            self.libc = ctypes.CDLL(None)
+            self.libc.gnu_get_libc_version  # noqa: B018 - present in glibc only
+        except (OSError, AttributeError):
+            self.libc = None
+
+    def fix_thresholds(self) -> bool:
+        """Set both thresholds; False where this is not glibc."""
+        if self.libc is None:
+            return False
+        return bool(
+            self.libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD_BYTES)
+            and self.libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD_BYTES)
+        )
+
+    def maybe_trim(self) -> bool:
+        """``malloc_trim(0)`` if the last one is :data:`MALLOC_TRIM_EVERY_S` old; whether it ran."""
+        now = self.clock()
+        if self.libc is None or now - self.last_s < MALLOC_TRIM_EVERY_S:
+            return False
+        self.libc.malloc_trim(0)
+        self.last_s = now
+        return True
 
 
 class _Lifecycle:
@@ -194,6 +248,8 @@ def run_until_signalled(service, describe, *, announce=print, prog: str) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    malloc = MallocTrim()
+    malloc.fix_thresholds()  # before start-up's threads and their arenas
     try:
         service.start()
         # What start-up built (torch, the model, the app, the zenoh session) lives as long
@@ -204,7 +260,7 @@ def run_until_signalled(service, describe, *, announce=print, prog: str) -> int:
         gc.freeze()
         announce(f"{prog}: {describe()}")
         while not stop.wait(0.5):
-            pass
+            malloc.maybe_trim()
         name = signal.Signals(received[0]).name if received else "stop"
         announce(f"{prog}: {name} received, shutting down")
     finally:

@@ -9,6 +9,8 @@ SQLite connections get, on every connect:
 - ``foreign_keys=ON``: SQLite leaves them off unless asked;
 - ``busy_timeout=5000``: a writer waits up to 5 s for another writer.
 
+and no prepared-statement cache (:data:`SQLITE_CACHED_STATEMENTS`).
+
 Every engine of :func:`make_engine` carries a :class:`StorageAlarm`
 (:func:`storage_alarm`): a statement or commit that fails because the
 database's storage is full (SQLite ``SQLITE_FULL``, PostgreSQL ``53100
@@ -45,6 +47,18 @@ SQLITE_PRAGMAS = (
     "PRAGMA busy_timeout=5000",
 )
 
+SQLITE_CACHED_STATEMENTS = 0
+"""Prepared statements each SQLite connection keeps (the driver's ``cached_statements``,
+128 by default): none. A statement keeps the values last bound to it, copied into
+SQLite's memory, as long as it stays prepared, and the ingest's multi-row statements
+(``INSERT ... VALUES`` of up to 500 chunks, ``IN`` lists of up to 500 keys;
+:mod:`service.store.repository`) have a new SQL text for every row count: the cache
+held the payloads (4.4 kB a 1-s chunk) of its last 128 batch sizes, up to 280 MiB a
+connection. ``bench.soak`` zenoh 1000 phones: the serve at 450-490 MiB with the cache,
+about 240-280 without (tests/service/test_store_memory.py measures it). Preparing anew
+costs about 1 ms per 500-row chunk ``INSERT`` (0.1 ms per 500-key ``IN``), some 2.5 us
+per stored chunk: a few per cent of the ingest's time per chunk."""
+
 POSTGRES_DISK_FULL = "53100"
 """PostgreSQL's SQLSTATE ``disk_full``."""
 
@@ -60,7 +74,14 @@ def make_engine(database_url: str, *, echo: bool = False) -> Engine:
     if url.get_backend_name() == "sqlite":
         if url.database and url.database != ":memory:" and not url.database.startswith("file:"):
             Path(url.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, echo=echo, connect_args={"check_same_thread": False})
+        engine = create_engine(
+            url,
+            echo=echo,
+            connect_args={
+                "check_same_thread": False,
+                "cached_statements": SQLITE_CACHED_STATEMENTS,
+            },
+        )
         event.listen(engine, "connect", _sqlite_pragmas)
     else:
         engine = create_engine(url, echo=echo, pool_pre_ping=True)
