@@ -168,6 +168,8 @@ def install_exception_handlers(app: FastAPI) -> None:
     from sqlalchemy.exc import OperationalError
     from starlette.exceptions import HTTPException as StarletteHTTPException
 
+    from service.store.db import is_storage_full
+
     async def service_error(_request, exc: ServiceError) -> JSONResponse:
         if exc.status_code >= 500:
             log.warning("%s: %s", type(exc).__name__, exc.detail)
@@ -193,8 +195,14 @@ def install_exception_handlers(app: FastAPI) -> None:
         )
 
     async def database_down(_request, exc: OperationalError) -> JSONResponse:
-        log.warning("database error: %s", exc)
-        body = ServiceUnavailable("the database is unavailable; retry later").body()
+        if is_storage_full(exc.orig):
+            # the store's alarm logs the episode once (service.store.db.StorageAlarm)
+            log.debug("database storage full: %s", exc.orig)
+            reason = "the database's storage is full; nothing was stored: retry later"
+        else:
+            log.warning("database error: %s", exc)
+            reason = "the database is unavailable; retry later"
+        body = ServiceUnavailable(reason).body()
         return JSONResponse(body, status_code=503, headers={"Retry-After": "5"})
 
     async def unexpected(_request, exc: Exception) -> JSONResponse:

@@ -56,7 +56,7 @@ from service.errors import (
 from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store import repository
-from service.store.db import session_scope
+from service.store.db import is_storage_full, session_scope
 from service.store.models import Device
 from service.wire import Frame, FrameKind
 
@@ -500,7 +500,9 @@ def _refusal(exc: ServiceError | ValueError) -> ServiceError:
 
 
 def _reason(exc: OperationalError) -> str:
-    """The driver's exception name: says what failed without the connection details."""
+    """What failed without the connection details: storage full, or the driver's exception."""
+    if is_storage_full(exc.orig):
+        return "its storage is full"
     return type(exc.orig).__name__ if exc.orig is not None else "OperationalError"
 
 

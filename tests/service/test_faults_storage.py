@@ -150,7 +150,8 @@ def test_a_full_disk_answers_503_keeps_the_store_whole_and_raises_the_alarm(full
             assert answers[seq].json()["accepted"] == [seq]
         for response in [*(answers[s] for s in refused), batch]:
             assert response.status_code == 503, response.text
-            assert response.json()["code"] == "unavailable" and response.json()["detail"]
+            assert response.json()["code"] == "unavailable"
+            assert "storage is full" in response.json()["detail"]
             assert response.headers["Retry-After"]
 
         # nothing half-written: the store is whole and holds exactly what was acknowledged
@@ -224,6 +225,7 @@ def test_a_full_disk_is_unavailable_to_zenoh_senders(full_store):
     assert len(acked) >= 3 and len(refused) >= 10
     assert all(o.error is not None and o.error.code == "unavailable" for o in refused)
     assert "not stored" in refused[0].error.detail
+    assert "storage is full" in refused[0].error.detail
     batch = ingestor.handle_many(messages[30:])  # received together: one transaction
     assert all(o.error is not None and o.error.code == "unavailable" for o in batch)
     assert ingestor.counts["unavailable"] == len(refused) + len(batch)
