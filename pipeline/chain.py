@@ -39,6 +39,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy import stats
@@ -49,7 +50,7 @@ from pipeline.denoise import denoise_modwpt
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 4
+CONFIG_VERSION = 5
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
@@ -58,7 +59,10 @@ bootstrap draws only phones the consensus kept; a non-green placard resting on a
 where a phone was outvoted through much of the shaking is ``unknown`` (``tag``). 4: step 5b
 restores the band under the high-pass from the story shear (:mod:`pipeline.shear`), the
 band's bootstrap drops a floor a draw leaves short of the coverage rule, and the band adds a
-calibrated model error (``drift.model_error_fraction``)."""
+calibrated model error (``drift.model_error_fraction``). 5: a phone outvoted through much
+of the shaking is rejected while two floor mates agree (``drift.max_outvoted_fraction``), a
+floor is contested only by two or more outvoted phones, and a building with unknown stories
+is red when a known story's band reaches red."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -88,6 +92,10 @@ DEFAULT_CONFIG: dict = {
         "min_observed_fraction": 0.5,
         "max_unbridged_s": 0.1,
         "min_usable_fraction": 0.1,
+        # a phone its floor mates outvoted on more of the shaking than this is rejected
+        # when at least two floor mates within it remain (_outvoted); the band's
+        # bootstrap leaves it out too
+        "max_outvoted_fraction": 0.25,
         "band_level": 0.9,
         "band_replicates": 40,
         "band_seed": 0,
@@ -104,7 +112,7 @@ DEFAULT_CONFIG: dict = {
         "limits": DEFAULT_DRIFT_LIMITS,
         # a floor where this many phones were outvoted on over this share of the shaking
         # is contested: a non-green placard resting on it is not posted (see _tag)
-        "contested_min_phones": 1,
+        "contested_min_phones": 2,
         "contested_fraction": 0.2,
     },
 }
@@ -157,7 +165,7 @@ class _Phone:
     x: np.ndarray | None = None  # denoised x on the building grid, pre-event mean removed
     valid: np.ndarray | None = None
     sliding: np.ndarray | None = None
-    consensus_bad: np.ndarray | None = None  # samples its floor mates outvoted
+    outvoted_share: float | None = None  # of the shaking window, its floor mates outvoting it
     noise_var_x: float = math.nan
     reject_reason: str | None = None
     info: dict = field(default_factory=dict)
@@ -208,33 +216,24 @@ def assess(
     if not live:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no usable phones")
 
-    with clock("sync"):
-        _synchronise(live, fs, cfg)
-        _reanchor_floors(live, cfg)
-        grid_t0, n_grid = _building_grid(live, fs)
-        for p in live:
-            _to_building_grid(p, grid_t0, n_grid, fs, cfg)
-
-    acc = np.column_stack([p.x for p in live])
-    usable = np.column_stack([p.valid & ~p.sliding for p in live])
-    floors = np.array([p.floor for p in live])
-    noise_var = np.array([p.noise_var_x for p in live])
-    with clock("fuse"):
-        _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg)
-        fused, floor_acc, bridge_reports = _fuse_and_bridge(
-            acc, usable, floors, noise_var, n_floors, fs, cfg, heights
-        )
-    has_data = np.array([np.any(floors == f) for f in range(n_floors)])
-    noise_sigma = float(np.sqrt(np.median(noise_var)))
     try:
-        with clock("integrate"):
-            window = integrate.shaking_window(
-                np.where(fused.observed[:, has_data], floor_acc[:, has_data], 0.0),
-                fs,
-                noise_sigma_m_s2=noise_sigma,
-            )
-    except ValueError:
+        stage = _align_and_fuse(live, n_floors, fs, cfg, heights, clock)
+        outvoted = _outvoted(live, cfg)
+        if outvoted:
+            # the dissenters leave every step, their clocks' pull on the sync included
+            for i, share in outvoted.items():
+                live[i].reject_reason = (
+                    f"outvoted by its floor mates on {share:.0%} of the shaking: not "
+                    "measuring the floor (sliding unnoticed, or not a phone on it)"
+                )
+            live = [p for p in live if p.reject_reason is None]
+            stage = _align_and_fuse(live, n_floors, fs, cfg, heights, clock)
+    except _NoShaking:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no shaking found")
+    for p in phones:
+        p.info.pop("denoised_own", None)  # the building grid holds it now
+    grid_t0, acc, usable, floors, noise_var, fused, floor_acc, bridge_reports, window = stage
+    has_data = np.array([np.any(floors == f) for f in range(n_floors)])
 
     usable_w = usable[window.start : window.end]
     dropped = []
@@ -286,7 +285,7 @@ def assess(
         )
         band = _with_model_error(band, peak, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
-        contested = _contested_floors(live, window, cfg)
+        contested = _contested_floors(phones, cfg)
         tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg, contested)
 
     t_start = epoch0 + grid_t0 + window.start / fs
@@ -522,7 +521,7 @@ def _to_building_grid(p: _Phone, t0: float, n: int, fs: float, cfg: dict) -> Non
     """Move the phone's denoised x and slip mask onto the building grid."""
     own_t = p.own.time_s
     target = t0 + np.arange(n) / fs + p.offset_s  # building grid in the phone's clock
-    x = p.info.pop("denoised_own")[:, 0] - p.pre_mean[0]
+    x = p.info["denoised_own"][:, 0] - p.pre_mean[0]
     inside = (target >= own_t[0]) & (target <= own_t[-1])
     pos = np.clip((target - own_t[0]) * fs, 0, own_t.size - 1)
     lo = np.floor(pos).astype(int)
@@ -538,16 +537,73 @@ def _to_building_grid(p: _Phone, t0: float, n: int, fs: float, cfg: dict) -> Non
     p.noise_var_x = float(np.nanvar(x[pre]))
 
 
-def _apply_consensus(live, acc, usable, floors, noise_var, fs, cfg) -> None:
-    """Drop samples where a phone disagrees with its floor mates (in place on ``usable``)."""
+class _NoShaking(Exception):
+    """The fused records hold no shaking window."""
+
+
+class _Stage(NamedTuple):
+    """Steps 2-4 on one set of phones: the building grid, the phones' columns on it, the
+    fused floors and the shaking window."""
+
+    grid_t0: float
+    acc: np.ndarray
+    usable: np.ndarray
+    floors: np.ndarray
+    noise_var: np.ndarray
+    fused: fusion.FusedFloors
+    floor_acc: np.ndarray
+    bridge_reports: list
+    window: integrate.ShakingWindow
+
+
+def _align_and_fuse(live, n_floors, fs, cfg, heights, clock) -> _Stage:
+    """Synchronise ``live`` (step 2), move them onto one grid, apply the floor consensus,
+    fuse and bridge (step 4), find the shaking window and note each phone's outvoted share
+    of it (``_Phone.outvoted_share``). :class:`_NoShaking` when there is none."""
+    with clock("sync"):
+        _synchronise(live, fs, cfg)
+        _reanchor_floors(live, cfg)
+        grid_t0, n_grid = _building_grid(live, fs)
+        for p in live:
+            _to_building_grid(p, grid_t0, n_grid, fs, cfg)
+    acc = np.column_stack([p.x for p in live])
+    usable = np.column_stack([p.valid & ~p.sliding for p in live])
+    floors = np.array([p.floor for p in live])
+    noise_var = np.array([p.noise_var_x for p in live])
+    with clock("fuse"):
+        bad = _apply_consensus(acc, usable, floors, noise_var, fs, cfg)
+        fused, floor_acc, bridge_reports = _fuse_and_bridge(
+            acc, usable, floors, noise_var, n_floors, fs, cfg, heights
+        )
+    has_data = np.array([np.any(floors == f) for f in range(n_floors)])
+    noise_sigma = float(np.sqrt(np.median(noise_var)))
+    try:
+        with clock("integrate"):
+            window = integrate.shaking_window(
+                np.where(fused.observed[:, has_data], floor_acc[:, has_data], 0.0),
+                fs,
+                noise_sigma_m_s2=noise_sigma,
+            )
+    except ValueError as exc:
+        raise _NoShaking from exc
+    for i, p in enumerate(live):
+        p.info["consensus_rejected_fraction"] = round(float(bad[:, i].mean()), 4)
+        p.outvoted_share = float(bad[window.start : window.end, i].mean())
+    return _Stage(grid_t0, acc, usable, floors, noise_var, fused, floor_acc, bridge_reports, window)
+
+
+def _apply_consensus(acc, usable, floors, noise_var, fs, cfg) -> np.ndarray:
+    """Drop samples where a phone disagrees with its floor mates (in place on ``usable``);
+    the (n, phones) mask of those samples."""
     params = consensus.ConsensusParams(**cfg["consensus"])
+    bad = np.zeros(usable.shape, dtype=bool)
     for f in np.unique(floors):
         on = np.flatnonzero(floors == f)
-        bad = consensus.disagreeing(acc[:, on], usable[:, on], np.sqrt(noise_var[on]), fs, params)
-        usable[:, on] &= ~bad
-        for j, i in enumerate(on):
-            live[i].consensus_bad = bad[:, j]
-            live[i].info["consensus_rejected_fraction"] = round(float(bad[:, j].mean()), 4)
+        bad[:, on] = consensus.disagreeing(
+            acc[:, on], usable[:, on], np.sqrt(noise_var[on]), fs, params
+        )
+    usable &= ~bad
+    return bad
 
 
 def _fuse_and_bridge(acc, usable, floors, noise_var, n_floors, fs, cfg, heights):
@@ -762,18 +818,13 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
     return float(min(corner, cfg["integrate"]["corner_cap_f1_fraction"] * f1))
 
 
-BAND_MAX_DISPUTED_FRACTION = 0.25
-"""A phone outvoted by its floor mates on more of the shaking window than this is not
-drawn by the band's bootstrap."""
-
-
 def _bootstrap_band(
     live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner, like=None
 ):
     """Per-story (low, high) of the peak drift over phone resamples and clock jitter.
 
     Each replicate draws every measured floor's phones with replacement (those
-    the consensus outvoted on over ``BAND_MAX_DISPUTED_FRACTION`` of the window
+    the consensus outvoted on over ``drift.max_outvoted_fraction`` of the window
     are left out, unless that leaves none), jitters every phone's clock by its
     offset sd, fuses by the inverse-variance
     mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
@@ -794,11 +845,11 @@ def _bootstrap_band(
     # Resample the phones the fusion leaned on: one that its floor mates outvoted
     # through much of the shaking would otherwise be drawn as often as an honest one,
     # and a few fakes would widen the band to another tag (bench/sybil.py).
-    disputed = np.array([p.consensus_bad[w].mean() for p in live])
+    disputed = np.array([p.outvoted_share for p in live])
     kept = {}
     for f in np.flatnonzero(measured):
         members = np.flatnonzero(floors == f)
-        leaned_on = members[disputed[members] <= BAND_MAX_DISPUTED_FRACTION]
+        leaned_on = members[disputed[members] <= params["max_outvoted_fraction"]]
         kept[f] = leaned_on if leaned_on.size else members
     peaks = np.full((n_rep, n_stories), np.nan)
     for b in range(n_rep):
@@ -915,14 +966,36 @@ def _stories(peak, band, sources) -> list[dict]:
     return out
 
 
-def _contested_floors(live, window, cfg) -> dict[int, int]:
-    """Floor -> phones its floor mates outvoted on over ``contested_fraction`` of the window,
-    for floors with at least ``contested_min_phones`` of them."""
-    w = slice(window.start, window.end)
+def _outvoted(live, cfg) -> dict[int, float]:
+    """Index in ``live`` -> outvoted share of the shaking, for the phones to reject.
+
+    A phone that its floor mates outvoted (:mod:`pipeline.consensus`) on more than
+    ``drift.max_outvoted_fraction`` of the shaking is not measuring the floor: a
+    slide the detector missed, a table sliding under it, or a fake. The consensus
+    already drops its disagreeing samples, but the rest are suspect too: a fake sine
+    sits inside the tolerance near its zero crossings and would bias the fusion its
+    way, sample after sample (bench/sybil.py). It is rejected only where at least
+    two of its floor mates stay within the share, so a floor is never emptied by
+    its own disagreement (that floor is *contested* instead, :func:`_tag`).
+    """
+    limit = cfg["drift"]["max_outvoted_fraction"]
+    out: dict[int, float] = {}
+    for f in {p.floor for p in live}:
+        members = [i for i, p in enumerate(live) if p.floor == f]
+        bad = [i for i in members if live[i].outvoted_share > limit]
+        if bad and len(members) - len(bad) >= 2:
+            out.update({i: live[i].outvoted_share for i in bad})
+    return out
+
+
+def _contested_floors(phones, cfg) -> dict[int, int]:
+    """Floor -> phones its floor mates outvoted on over ``contested_fraction`` of the
+    shaking (those rejected for it included), for floors with at least
+    ``contested_min_phones`` of them."""
     params = cfg["tag"]
     counts: dict[int, int] = {}
-    for p in live:
-        if p.consensus_bad is not None and p.consensus_bad[w].mean() > params["contested_fraction"]:
+    for p in phones:
+        if p.outvoted_share is not None and p.outvoted_share > params["contested_fraction"]:
             counts[p.floor] = counts.get(p.floor, 0) + 1
     return {f: k for f, k in counts.items() if k >= params["contested_min_phones"]}
 
@@ -933,13 +1006,15 @@ def _tag(
     """The placard, never more definite than the data.
 
     ``unknown`` when no story could be estimated, when some could not and the
-    others do not reach red, when the 90 % band spans green to red, or when the
-    story that sets a non-green placard touches a *contested* floor (one where
-    ``contested_min_phones`` phones were outvoted by their floor mates on over
-    ``contested_fraction`` of the shaking, :func:`_contested_floors`): honest
-    phones on a floor agree, so a floor that disagrees with itself cannot carry a
-    restrictive placard, and a few fake phones can force ``unknown`` but not red
-    (bench/sybil.py; none of the 27 honest bench buildings has a contested floor).
+    others' bands do not reach red (a story the data cannot see can only make the
+    placard more severe, and red is the most severe), when the 90 % band spans
+    green to red, or when the story that sets a non-green placard touches a
+    *contested* floor (one where ``contested_min_phones`` phones were outvoted by
+    their floor mates on over ``contested_fraction`` of the shaking,
+    :func:`_contested_floors`): honest phones on a floor agree, so a floor split
+    into camps cannot carry a restrictive placard. A lone dissenter is not a camp:
+    it is rejected (:func:`_outvoted`) and the majority measures the floor. So a
+    few fake phones can force ``unknown`` but not red (bench/sybil.py).
     Otherwise the most severe tag the 90 % band reaches: a green placard is
     posted only when the whole band is green (the point estimate's tag is in
     the reason). Erring to the more restrictive placard is ATC-20's practice.
@@ -950,16 +1025,16 @@ def _tag(
         return "unknown", None, "no story could be estimated"
     max_peak = max(s["peak_idr"] for s in known)
     point = tag_for_drift(max_peak, structure_type, limits)
-    if len(known) < len(stories) and point != "red":
-        return (
-            "unknown",
-            max_peak,
-            "some stories could not be estimated and the others do not reach red",
-        )
     lows = [s.get("peak_idr_low", s["peak_idr"]) for s in known]
     highs = [s.get("peak_idr_high", s["peak_idr"]) for s in known]
     tag_low = tag_for_drift(max(lows), structure_type, limits)
     tag_high = tag_for_drift(max(highs), structure_type, limits)
+    if len(known) < len(stories) and tag_high != "red":
+        return (
+            "unknown",
+            max_peak,
+            "some stories could not be estimated and the others' 90 % bands do not reach red",
+        )
     rank = {t: i for i, t in enumerate(TAGS)}
     if rank[tag_high] - rank[tag_low] >= 2:
         return "unknown", max_peak, f"the 90 % band spans {tag_low} to {tag_high}"

@@ -193,9 +193,23 @@ def test_cli_assess_reports_a_missing_folder(tmp_path, capsys):
     assert not (tmp_path / "r.json").exists()
 
 
+def test_a_fake_phone_outvoted_by_its_floor_mates_is_rejected(full_folder, full, tmp_path):
+    from bench import sybil
+
+    folder, _ = full_folder
+    clean, _ = full
+    facts = sybil.scenario_facts(folder)
+    fakes = sybil.fakes_for(facts, [2], 1)  # a red-drift sine among floor 2's three phones
+    result = assess_folder(sybil.attacked_folder(folder, fakes, tmp_path / "attacked"))
+    rejected = {r["device_id"]: r["reason"] for r in result["floors"][2]["devices_rejected"]}
+    assert "outvoted by its floor mates" in rejected["c3-f2-sybil00"]
+    assert len(result["floors"][2]["devices_used"]) == 3
+    # once rejected it takes no part in any step (its clock's pull on the sync included)
+    assert (result["tag"], result["stories"]) == (clean["tag"], clean["stories"])
+
+
 def test_a_placard_resting_on_a_contested_floor_is_not_posted():
-    from pipeline.chain import _contested_floors, _Phone, _tag
-    from pipeline.integrate import ShakingWindow
+    from pipeline.chain import _contested_floors, _tag
 
     def story(k, peak):
         return {"story": k, "source": "measured", "peak_idr": peak,
@@ -209,15 +223,46 @@ def test_a_placard_resting_on_a_contested_floor_is_not_posted():
     assert _tag(stories, "steel-moment-frame", cfg, {0: 1})[0] == "red"  # not what drives it
     assert _tag([story(1, 0.004)], "steel-moment-frame", cfg, {1: 3})[0] == "green"
 
-    window = ShakingWindow(100, 200, 200.0)
-    phones = []
-    for floor, outvoted in ((1, 30), (1, 0), (2, 10), (2, 0)):  # samples of the window
-        p = _Phone(rec=None, floor=floor)
-        p.consensus_bad = np.zeros(300, dtype=bool)
-        p.consensus_bad[100 : 100 + outvoted] = True
-        p.consensus_bad[:100] = True  # before the shaking: does not count
-        phones.append(p)
-    assert _contested_floors(phones, window, cfg) == {1: 1}
+    # floor 1: two phones outvoted on 30 % of the shaking, a camp; floor 2: one on 10 %
+    # (under the 20 % share); floor 3: a lone dissenter, not a camp; floor 4: rejected
+    # at an earlier step (no share)
+    spec = [(1, 0.3), (1, 0.3), (1, 0.0), (2, 0.1), (2, 0.0), (3, 0.6), (3, 0.0), (4, None)]
+    assert _contested_floors(_phones_outvoted(spec), cfg) == {1: 2}
+
+
+def _phones_outvoted(spec):
+    """Bare phones for the tag rules: (floor, share of the shaking outvoted)."""
+    from pipeline.chain import _Phone
+
+    return [_Phone(rec=None, floor=floor, outvoted_share=share) for floor, share in spec]
+
+
+def test_a_lone_dissenter_is_rejected_only_while_two_floor_mates_agree():
+    from pipeline.chain import _outvoted
+
+    cfg = merge_config(None)  # max_outvoted_fraction 0.25
+    spec = [(0, 0.26), (0, 0.25), (0, 0), (0, 0), (1, 0.4), (1, 0), (2, 0.5), (2, 0.5), (2, 0)]
+    # floor 0: 26 % is over the share, 25 % is not; floor 1 keeps one mate only;
+    # floor 2's two dissenters leave one mate: nobody is rejected there either
+    assert _outvoted(_phones_outvoted(spec), cfg) == {0: 0.26}
+
+
+def test_a_partly_unknown_building_is_red_only_when_a_known_band_reaches_red():
+    from pipeline.chain import _tag
+
+    cfg = merge_config(None)
+    unknown = {"story": 3, "source": "unknown", "peak_idr": None}
+
+    def story(k, peak, high):
+        return {"story": k, "source": "measured", "peak_idr": peak,
+                "peak_idr_low": 0.8 * peak, "peak_idr_high": high}  # fmt: skip
+
+    tag, _, reason = _tag([story(1, 0.02, 0.024), story(2, 0.01, 0.012), unknown],
+                          "steel-moment-frame", cfg)  # fmt: skip
+    assert tag == "unknown" and "do not reach red" in reason
+    tag, peak, _ = _tag([story(1, 0.022, 0.027), story(2, 0.01, 0.012), unknown],
+                        "steel-moment-frame", cfg)  # fmt: skip
+    assert (tag, peak) == ("red", 0.022)
 
 
 def test_the_model_error_joins_the_bootstrap_band_in_quadrature():
