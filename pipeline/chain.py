@@ -61,8 +61,10 @@ restores the band under the high-pass from the story shear (:mod:`pipeline.shear
 band's bootstrap drops a floor a draw leaves short of the coverage rule, and the band adds a
 calibrated model error (``drift.model_error_fraction``). 5: a phone outvoted through much
 of the shaking is rejected while two floor mates agree (``drift.max_outvoted_fraction``), a
-floor is contested only by two or more outvoted phones, and a building with unknown stories
-is red when a known story's band reaches red."""
+floor is contested only by two or more outvoted phones, a building with unknown stories is
+red when a known story's band reaches red, the softer corner widens a band only where
+its rise beats the phones' noise (``_widen_for_corner``), and the point estimate is less
+the lift that noise gives a peak (``drift.noise_bias_correction``)."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -101,6 +103,8 @@ DEFAULT_CONFIG: dict = {
         "band_seed": 0,
         # relative sd of the error the bootstrap cannot see (_with_model_error)
         "model_error_fraction": 0.10,
+        # the point estimate less the lift the phones' noise gives a peak (_noise_peak_bias)
+        "noise_bias_correction": True,
         # step 5b: the band under the high-pass from the story shear (pipeline/shear.py)
         "restore_low_band": True,
         "flow_fraction": shear.FLOW_FRACTION,
@@ -283,6 +287,7 @@ def assess(
         band = _widen_for_corner(
             band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=restored
         )
+        peak = peak - _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg)
         band = _with_model_error(band, peak, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
         contested = _contested_floors(phones, cfg)
@@ -899,8 +904,11 @@ def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corn
 
     The corner trades noise against low-frequency drift (a yielded story's
     residual drift sits there). The peaks recomputed with a lower corner
-    (``band_corner_fraction`` of it) bound how much the filter may be hiding;
-    the band reaches out to them.
+    (``band_corner_fraction`` of it) bound how much the filter may be hiding,
+    and the band reaches out to them where the rise is more than the phones'
+    noise alone gives (:func:`_noise_only_rise`): the extra band's noise grows as
+    f^-4 in displacement, and on its own it doubled the bands of a tall green
+    building's stories (b10-green-0 in bench/assess.py).
     """
     if corner is None or band is None or measured.sum() < 2:
         return band
@@ -911,9 +919,78 @@ def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corn
         floor_acc, measured, window, fs, softer_corner, heights, cfg, like=like
     )
     softer = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights)) - peak
+    noise = _noise_only_rise(floor_acc, measured, window, fs, heights, corner, softer_corner, cfg)
+    softer = np.where(softer > noise, softer, 0.0)
     low, high = band
     with np.errstate(invalid="ignore"):
         return np.fmin(low, softer), np.fmax(high, softer)
+
+
+NOISE_DRAWS = 40
+NOISE_RISE_QUANTILE = 0.95
+NOISE_DRAWS_FS_HZ = 20.0
+"""The noise draws' rate: double integration leaves nothing of white noise above a few
+hertz, so the draws are made at this rate, not the grid's (ten times cheaper at 200 Hz)."""
+
+
+def _noise_drift_draws(floor_acc, measured, window, fs, heights, corners, cfg) -> np.ndarray:
+    """(draws, corners, samples, stories): drift ratios of the phones' noise alone.
+
+    Each of ``NOISE_DRAWS`` draws gives every measured floor white noise of the
+    density its fused record has in the pre-event stillness (the corner's own noise
+    model, :func:`_highpass_corner`), over the window's length at
+    ``NOISE_DRAWS_FS_HZ``, and integrates it with each of ``corners`` as the estimate
+    is integrated, floors without data filled over height. Seeded by
+    ``drift.band_seed``.
+    """
+    cols = np.flatnonzero(measured)
+    pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
+    psd = integrate.low_band_noise_psd(floor_acc[pre][:, cols], fs)
+    rate = min(fs, NOISE_DRAWS_FS_HZ)
+    sigma = np.sqrt(psd * rate / 2.0)  # white noise of one-sided density psd at this rate
+    rng = np.random.default_rng(cfg["drift"]["band_seed"])
+    n = max(2, round(window.duration_s * rate))
+    whole = integrate.ShakingWindow(0, n, rate)
+    out = np.empty((NOISE_DRAWS, len(corners), n, heights.size))
+    disp = np.full((n, measured.size), np.nan)
+    for b in range(NOISE_DRAWS):
+        noise = rng.standard_normal((n, cols.size)) * sigma
+        for c, f_c in enumerate(corners):
+            disp[:, cols] = integrate.integrate_zupt(noise, rate, whole, highpass_hz=f_c).disp_m
+            filled = drift.fill_missing_floors(disp, measured, heights)
+            out[b, c] = drift.story_drift_ratios(filled.disp_m, heights)
+    return out
+
+
+def _noise_only_rise(floor_acc, measured, window, fs, heights, corner, softer_corner, cfg):
+    """Per story, the ``NOISE_RISE_QUANTILE`` over noise draws (:func:`_noise_drift_draws`)
+    of how much the softer corner raises the peak drift ratio of noise alone."""
+    draws = _noise_drift_draws(
+        floor_acc, measured, window, fs, heights, (corner, softer_corner), cfg
+    )
+    peaks = np.max(np.abs(draws), axis=2)
+    return np.quantile(peaks[:, 1] - peaks[:, 0], NOISE_RISE_QUANTILE, axis=0)
+
+
+def _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg):
+    """Per story, how far the phones' noise lifts the peak drift ratio (>= 0).
+
+    A peak of |signal + noise| sits above the signal's peak on average: in a tall
+    green building the drift noise is 10-20 % of a story's peak and the estimates
+    came out 10-30 % high (b10-green-0 in bench/assess.py). The bias is estimated
+    the bootstrap's way, with the estimate standing in for the truth: the mean over
+    noise draws (:func:`_noise_drift_draws`, at the estimate's corner) of
+    peak(estimate + noise) less peak(estimate), both at the draws' rate. Zero where
+    ``drift.noise_bias_correction`` is off or there is no corner.
+    """
+    if corner is None or not cfg["drift"]["noise_bias_correction"] or measured.sum() < 2:
+        return np.zeros(heights.size)
+    draws = _noise_drift_draws(floor_acc, measured, window, fs, heights, (corner,), cfg)[:, 0]
+    at = np.minimum(np.rint(np.arange(draws.shape[1]) * fs / NOISE_DRAWS_FS_HZ), len(idr) - 1)
+    estimate = idr[at.astype(int)]
+    lifted = np.max(np.abs(estimate[None] + draws), axis=1).mean(axis=0)
+    with np.errstate(invalid="ignore"):
+        return np.maximum(lifted - drift.peak_abs(estimate), 0.0)
 
 
 def _with_model_error(band, peak, cfg):

@@ -7,7 +7,7 @@ import pytest
 
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
-from pipeline import chain
+from pipeline import chain, drift
 from pipeline.chain import CONFIG_VERSION, assess_folder, merge_config, slip_mask_rows
 from pipeline.io import read_recording
 from service.cli import main
@@ -276,3 +276,70 @@ def test_the_model_error_joins_the_bootstrap_band_in_quadrature():
     off = merge_config({"drift": {"model_error_fraction": 0.0}})
     band = (np.array([-0.001]), np.array([0.002]))
     assert chain._with_model_error(band, np.array([0.01]), off) is band
+
+
+def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
+    from pipeline.chain import _floor_displacements, _widen_for_corner
+    from pipeline.integrate import ShakingWindow
+
+    fs, heights, corner = 200.0, np.array([3.5, 3.5, 3.5]), 0.25
+    cfg = merge_config({"drift": {"restore_low_band": False}})
+    t = np.arange(round(70 * fs)) / fs
+    rng = np.random.default_rng(11)
+    noise = rng.normal(0.0, 0.03, size=(t.size, 4))  # fused floors, still and shaking alike
+    window = ShakingWindow(round(12 * fs), t.size, fs)
+    measured = np.ones(4, dtype=bool)
+
+    def widened(floor_acc):
+        filled, _ = _floor_displacements(floor_acc, measured, window, fs, corner, heights, cfg)
+        peak = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
+        zero = (np.zeros(3), np.zeros(3))
+        args = (floor_acc, measured, window, fs, heights, corner, cfg)
+        return _widen_for_corner(zero, peak, *args)[1]
+
+    # noise alone: the softer corner's rise is the noise's, and the band stays put
+    np.testing.assert_array_equal(widened(noise), 0.0)
+    # floor 2 creeps 5 cm in 4 s (a yielded story's one-sided excursion, mostly under
+    # the corner): stories 2 and 3 are widened, by 7 mm over their height or more
+    creep = np.clip((t - 30.0) / 4.0, 0.0, 1.0)
+    x2 = 0.05 * (3 * creep**2 - 2 * creep**3)  # smooth step
+    acc = noise.copy()
+    acc[:, 2] += np.gradient(np.gradient(x2, 1 / fs), 1 / fs)
+    high = widened(acc)
+    assert high[0] == 0.0 and np.all(high[1:] > 0.007 / 3.5)
+
+
+def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
+    from pipeline.chain import _floor_displacements, _noise_peak_bias
+    from pipeline.integrate import ShakingWindow
+
+    fs, heights, corner = 200.0, np.array([3.5]), 0.25
+    cfg = merge_config({"drift": {"restore_low_band": False}})
+    t = np.arange(round(60 * fs)) / fs
+    window = ShakingWindow(round(12 * fs), t.size, fs)
+    measured = np.ones(2, dtype=bool)
+    envelope = np.where((t >= 20) & (t <= 40), np.sin(np.pi * (t - 20) / 20) ** 2, 0.0)
+    roof = 0.002 * envelope * np.sin(2 * np.pi * t)  # 2 mm at 1 Hz: a few noise sds
+    signal = np.zeros((t.size, 2))
+    signal[:, 1] = np.gradient(np.gradient(roof, 1 / fs), 1 / fs)
+
+    def peak_and_bias(acc):
+        filled, _ = _floor_displacements(acc, measured, window, fs, corner, heights, cfg)
+        idr = drift.story_drift_ratios(filled.disp_m, heights)
+        bias = _noise_peak_bias(idr, acc, measured, window, fs, heights, corner, cfg)
+        return drift.peak_abs(idr)[0], bias[0]
+
+    truth, no_bias = peak_and_bias(signal)  # no noise in the stillness: no lift
+    assert no_bias == 0.0
+    raw, corrected = [], []
+    for seed in range(16):  # noise of its own, not the draws'
+        noisy = signal + np.random.default_rng(100 + seed).normal(0.0, 0.03, signal.shape)
+        peak, bias = peak_and_bias(noisy)
+        raw.append(peak - truth)
+        corrected.append(peak - bias - truth)
+    assert np.mean(raw) > 0.15 * truth  # the noise lifts the peak (26 % here)
+    assert abs(np.mean(corrected)) < 0.5 * np.mean(raw)  # 9 % left
+    off = merge_config({"drift": {"restore_low_band": False, "noise_bias_correction": False}})
+    filled, _ = _floor_displacements(noisy, measured, window, fs, corner, heights, off)
+    idr = drift.story_drift_ratios(filled.disp_m, heights)
+    assert _noise_peak_bias(idr, noisy, measured, window, fs, heights, corner, off)[0] == 0.0
