@@ -22,9 +22,16 @@ integrals. The fill therefore carries the floor's velocity, hence its
 displacement, through the slip correctly to first order; what it cannot
 know is the shape of the acceleration inside the run, which matters little
 for displacement over runs shorter than a fraction of the building period.
-Runs longer than ``MAX_BRIDGE_S``, or with no phone sticking on both sides,
-are left unbridged (linear fill, reported) and count against the floor's
-coverage.
+
+One phone's slip may span several of the floor's runs (its floor mates
+stick briefly in between): its constraint is then one equation in their
+bumps, and it sizes a run once the others are sized by constraints of their
+own (:func:`_bump_sizes`); a run is never sized by splitting one velocity
+change among several unknowns, and one reached only that way needs two such
+constraints that agree. Each run takes the median over its constraints,
+robust to a phone whose 'stick' was not one. Runs longer than
+``MAX_BRIDGE_S``, or that no constraint sizes, are left unbridged (linear
+fill, reported) and count against the floor's coverage.
 """
 
 from __future__ import annotations
@@ -38,6 +45,12 @@ MAX_BRIDGE_S = 1.5
 
 MAX_CONSTRAINT_SPAN_S = 4.0
 """A phone's stick-to-stick interval used as a constraint must be at most this long."""
+
+PEELED_MIN_CONSTRAINTS = 2
+PEELED_MAX_SPREAD_M_S = 0.1
+"""A run sized through other runs' sizes (:func:`_bump_sizes`) needs at least
+``PEELED_MIN_CONSTRAINTS`` such constraints whose velocity changes agree within this:
+each one carries the other runs' errors, so one alone is not enough."""
 
 
 @dataclass
@@ -101,6 +114,7 @@ def bridge_floor(
     report = BridgeReport()
     max_run = round(max_bridge_s * fs)
     max_span = round(MAX_CONSTRAINT_SPAN_S * fs)
+    runs, bumps = [], []
     for start, end in runs_of(~observed):
         if start == 0 or end == n:
             report.unbridged.append((start, end))  # nothing to anchor to on one side
@@ -111,51 +125,97 @@ def bridge_floor(
         if base_m_s2 is not None and np.all(np.isfinite(base_m_s2[start - 1 : end + 1])):
             b = base_m_s2
             line = b[start:end] + (a_left - b[start - 1]) * (1 - s) + (a_right - b[end]) * s
-        targets = []
-        if end - start <= max_run:
-            targets = _run_integrals(acc, observed, phones, usable, start, end, max_span, dt)
-        if not targets:
-            acc[start:end] = line
+        acc[start:end] = line
+        runs.append((start, end))
+        bumps.append(s * (1.0 - s))
+    short = [k for k, (start, end) in enumerate(runs) if end - start <= max_run]
+    constraints = _constraints(acc, observed, phones, usable, runs, short, max_span, max_run, dt)
+    sizes, spreads = _bump_sizes(constraints, [dt * b.sum() for b in bumps])
+    for k, (start, end) in enumerate(runs):
+        if k not in sizes:
             report.unbridged_runs += 1
             report.unbridged_samples += end - start
             report.unbridged.append((start, end))
             continue
-        target = float(np.median(targets))  # robust to a phone whose 'stick' was not one
-        # trapezoid integral over [start-1, end] of the line alone, then size the bump
-        line_integral = dt * (0.5 * a_left + line.sum() + 0.5 * a_right)
-        bump = s * (1.0 - s)
-        c = (target - line_integral) / (dt * bump.sum())
-        acc[start:end] = line + c * bump
+        acc[start:end] += sizes[k] * bumps[k]
         report.bridged_runs += 1
         report.bridged_samples += end - start
-        report.velocity_spread_m_s.append(float(np.ptp(targets)) if len(targets) > 1 else 0.0)
+        report.velocity_spread_m_s.append(spreads[k])
     return acc, report
 
 
-def _run_integrals(
-    acc: np.ndarray,
-    observed: np.ndarray,
-    phones: np.ndarray,
-    usable: np.ndarray,
-    start: int,
-    end: int,
-    max_span: int,
-    dt: float,
-) -> list[float]:
-    """Per phone, the floor's velocity change over [start-1, end] that its slip implies."""
-    targets = []
-    for p in range(phones.shape[1]):
-        before = np.flatnonzero(usable[:start, p])
-        after = np.flatnonzero(usable[end:, p])
-        if before.size == 0 or after.size == 0:
-            continue
-        t_a, t_b = int(before[-1]), end + int(after[0])
-        if t_b - t_a > max_span or not np.all(np.isfinite(phones[t_a : t_b + 1, p])):
-            continue
-        # the floor must be observed on [t_a, start-1] and [end, t_b] (one run per constraint)
-        if not (observed[t_a:start].all() and observed[end : t_b + 1].all()):
-            continue
-        phone_dv = np.trapezoid(phones[t_a : t_b + 1, p], dx=dt)
-        known = np.trapezoid(acc[t_a:start], dx=dt) + np.trapezoid(acc[end : t_b + 1], dx=dt)
-        targets.append(phone_dv - known)
-    return targets
+def _constraints(acc, observed, phones, usable, runs, short, max_span, max_run, dt):
+    """Per phone slip that covers floor runs: (the runs' indices, the velocity change
+    their bumps must add to ``acc``, the line-filled record).
+
+    For run k and phone p: t_a is p's last sticking sample before the run, t_b its
+    first after; every floor run inside (t_a, t_b) is covered (p slides throughout,
+    so the floor is unobserved only in whole runs there). The constraint holds when
+    all those runs are short enough, the span is at most ``max_span`` (``max_run``,
+    the longest run bridged, when it covers several runs: the unknown shapes inside
+    must not matter more than one bridged run's) and p has data throughout: sum of
+    bumps = integral of p over [t_a, t_b] - that of ``acc``.
+    """
+    starts = np.array([start for start, _ in runs])
+    ends = np.array([end for _, end in runs])
+    found = {}
+    for k in short:
+        start, end = runs[k]
+        for p in range(phones.shape[1]):
+            before = np.flatnonzero(usable[:start, p])
+            after = np.flatnonzero(usable[end:, p])
+            if before.size == 0 or after.size == 0:
+                continue
+            t_a, t_b = int(before[-1]), end + int(after[0])
+            if (p, t_a) in found or t_b - t_a > max_span:
+                continue
+            if not np.all(np.isfinite(phones[t_a : t_b + 1, p])):
+                continue
+            covered = np.flatnonzero((starts > t_a) & (ends <= t_b))
+            if covered.size > 1 and t_b - t_a > max_run:
+                continue
+            if not set(covered.tolist()) <= set(short) or not observed[[t_a, t_b]].all():
+                continue
+            phone_dv = np.trapezoid(phones[t_a : t_b + 1, p], dx=dt)
+            found[(p, t_a)] = (
+                tuple(covered.tolist()),
+                phone_dv - np.trapezoid(acc[t_a : t_b + 1], dx=dt),
+            )
+    return list(found.values())
+
+
+def _bump_sizes(constraints, bump_integrals):
+    """Run index -> bump size c, and run index -> spread of its constraints' velocity
+    changes (m/s).
+
+    Round by round, a run is sized by the constraints that the runs sized so far
+    reduce to it alone: first the single-run ones, then those of a slip spanning
+    several runs once the others are known (one equation sizes one run). A run
+    takes the median over those constraints, robust to a phone whose 'stick' was
+    not one; a run that only multi-run constraints reach needs
+    ``PEELED_MIN_CONSTRAINTS`` of them agreeing within ``PEELED_MAX_SPREAD_M_S``,
+    since each carries the other runs' errors.
+    """
+    sizes: dict[int, float] = {}
+    spreads: dict[int, float] = {}
+    while True:
+        reduced: dict[int, list[tuple[bool, float]]] = {}
+        for covered, target in constraints:
+            unknown = [k for k in covered if k not in sizes]
+            if len(unknown) == 1:
+                known = sum(sizes[k] * bump_integrals[k] for k in covered if k in sizes)
+                reduced.setdefault(unknown[0], []).append((len(covered) > 1, target - known))
+        progress = False
+        for k, found in reduced.items():
+            targets = [t for _, t in found]
+            spread = float(np.ptp(targets)) if len(targets) > 1 else 0.0
+            through_others = all(multi for multi, _ in found)
+            if through_others and (
+                len(targets) < PEELED_MIN_CONSTRAINTS or spread > PEELED_MAX_SPREAD_M_S
+            ):
+                continue  # not corroborated
+            sizes[k] = float(np.median(targets)) / bump_integrals[k]
+            spreads[k] = spread
+            progress = True
+        if not progress:
+            return sizes, spreads

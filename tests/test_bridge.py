@@ -86,3 +86,39 @@ def test_long_runs_are_not_bridged():
         np.where(observed, floor, 0.0), observed, floor[:, None], observed[:, None], FS
     )
     assert report.unbridged_runs == 1 and report.unbridged_samples == 400
+
+
+def test_a_slip_spanning_several_runs_ties_their_fills_together():
+    """Two phones whose slips interleave: the floor's middle run lies under both phones'
+    slips, each of which spans another run as well, so no phone bounds it alone."""
+    t = np.arange(0, 4, 1 / FS)
+    floor = np.sin(2 * np.pi * t) + 0.5 * np.sin(2 * np.pi * 2.7 * t)
+    slips = {0: [(260, 280), (300, 420)], 1: [(250, 350), (360, 440)]}
+    phones = np.column_stack([floor, floor])
+    usable = np.ones((t.size, 2), bool)
+    for p, intervals in slips.items():
+        for a, b in intervals:
+            # sliding: a plateau whose integral from stick to stick is the floor's
+            dv = np.trapezoid(floor[a - 1 : b + 1], dx=1 / FS)
+            phones[a:b, p] = (dv * FS - 0.5 * (floor[a - 1] + floor[b])) / (b - a)
+            usable[a:b, p] = False
+    observed = usable.any(axis=1)
+    assert runs_of(~observed) == [(260, 280), (300, 350), (360, 420)]
+    filled, report = bridge_floor(np.where(observed, floor, 0.0), observed, phones, usable, FS)
+    assert report.bridged_runs == 3 and report.unbridged_runs == 0
+    for p, intervals in slips.items():  # every phone's velocity change is honoured
+        for a, b in intervals:
+            np.testing.assert_allclose(
+                np.trapezoid(filled[a - 1 : b + 1], dx=1 / FS),
+                np.trapezoid(phones[a - 1 : b + 1, p], dx=1 / FS),
+                atol=1e-12,
+            )
+    linear = np.where(observed, floor, np.interp(t, t[observed], floor[observed]))
+    err_bridged = np.max(np.abs(zupt_disp(filled) - zupt_disp(floor)))
+    err_linear = np.max(np.abs(zupt_disp(linear) - zupt_disp(floor)))
+    assert err_bridged < 0.2 * err_linear
+    # the middle run rests on two multi-run constraints; if they disagree (phone 1's
+    # first slip off by 0.3 m/s) it is not corroborated and stays unbridged
+    phones[250:350, 1] += 0.3 * FS / 100
+    _, report = bridge_floor(np.where(observed, floor, 0.0), observed, phones, usable, FS)
+    assert report.unbridged == [(300, 350)] and report.bridged_runs == 2
