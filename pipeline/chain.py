@@ -997,13 +997,13 @@ def _with_model_error(band, peak, cfg):
     """Add, in quadrature, the error that resampling the phones cannot see.
 
     The bootstrap draws phones and clocks; it cannot see what every phone of a floor
-    shares, nor the model's own error: the phones' scale errors (0.8-2.2 % each,
-    seed Eq. 3-11), whose floor average moves u_k against u_(k-1) by many times the
-    story's drift in a tall building; the building's time base between floors; the
-    equal floor masses of step 5b. ``drift.model_error_fraction`` is that error's
-    relative sd, calibrated on bench/assess.py: 0.10 makes the 90 % band hold 89.8 %
-    of its 177 stories' true peaks (75.7 % without), and does not change a
-    building's placard there.
+    shares, nor the model's own error: the floor's time base against the others
+    (the cross-floor sync is a model fit), the floor average of the phones' scale
+    errors (0.8-2.2 % each, seed Eq. 3-11), the equal floor masses of step 5b, the
+    shapes the bridges guess. ``drift.model_error_fraction`` is that error's
+    relative sd, calibrated on bench/assess.py: 0.10 made the 90 % band hold 89.8 %
+    of its 177 stories' true peaks (75.7 % without) without changing a building's
+    placard there.
     """
     fraction = cfg["drift"]["model_error_fraction"]
     if band is None or not fraction:
