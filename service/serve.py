@@ -49,9 +49,10 @@ log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 30.0
 
-MALLOC_MMAP_THRESHOLD_BYTES = 1 << 20
+MALLOC_MMAP_THRESHOLD_BYTES = 32 << 10
 """glibc's malloc serves blocks of this size and larger from their own ``mmap``, unmapped
-when freed (:class:`MallocTrim`)."""
+when freed (:class:`MallocTrim`). Below zenoh's receive buffers (48 KiB over this
+machine's loopback, up to 64 KiB), which must come and go with their samples."""
 MALLOC_TRIM_THRESHOLD_BYTES = 4 << 20
 """Free memory at the top of a malloc heap beyond this is returned to the OS at once."""
 MALLOC_TRIM_EVERY_S = 5.0
@@ -65,12 +66,26 @@ class MallocTrim:
     The ingest threads allocate and free a batch's chunks, frames and statements every
     batch (up to 4,096 chunks at once after a stall). glibc keeps what they free in the
     threads' arenas, resident, and raises its mmap and trim thresholds to the largest
-    block freed so far (up to 32 and 64 MiB): ``bench.soak`` zenoh 1000 phones swung by
-    20-40 MiB of such free memory from sample to sample. :meth:`fix_thresholds` sets
-    both thresholds once (which turns the raising off), so a large block goes back to
-    the OS when freed; :meth:`maybe_trim`, called from the serve's idle loop, runs
-    ``malloc_trim(0)`` every :data:`MALLOC_TRIM_EVERY_S`, which also returns the free
-    pages between live blocks (a few milliseconds each time).
+    block freed so far (up to 32 and 64 MiB). :meth:`fix_thresholds` sets both
+    thresholds once (which turns the raising off), so a block of
+    :data:`MALLOC_MMAP_THRESHOLD_BYTES` or more goes back to the OS when freed;
+    :meth:`maybe_trim`, called from the serve's idle loop, runs ``malloc_trim(0)`` every
+    :data:`MALLOC_TRIM_EVERY_S`, which also returns the free pages between live blocks
+    (a few milliseconds each time).
+
+    The blocks that made the RSS swing are zenoh's: its receive task reads every batch
+    that arrives into a zeroed buffer of the link's MTU (zenoh rounds 64 KiB down to the
+    socket's MSS: 48 KiB over this machine's loopback, just under 64 KiB on Ethernet), and a
+    sample's payload is a zero-copy slice of it, so each buffer lives until the last
+    sample read from it is dropped; a phone's batch is one 4 kB chunk, so a thousand
+    phones' second is up to a thousand buffers. Taken from the zenoh threads' arenas
+    (below the old 1 MiB threshold), each was resident in full once reused (calloc
+    zeroes it), and after their samples were handled 20-25 MiB of them lay free in
+    those arenas until the next trim: the 20-30 MiB sawtooth of ``bench.soak`` zenoh
+    1000 phones (issue 7; ``malloc_info`` and ``smaps`` per arena). Mapped on their own
+    only the pages a batch fills are resident, and they are unmapped with the last
+    sample. The price: numpy's temporaries of 32 KiB .. 1 MiB (the detector's) are
+    mapped and unmapped too.
     """
 
     def __init__(self, clock=time.monotonic) -> None:

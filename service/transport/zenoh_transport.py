@@ -159,28 +159,36 @@ class ZenohTransport:
         try:
             # iteration ends when the subscriber is undeclared or the session closes
             for sample in subscriber:
-                batch = [sample]
-                # what else is already waiting goes into the same transaction (one commit)
-                while len(batch) < self.capacity:
-                    try:
-                        more = subscriber.try_recv()
-                    except Exception:  # undeclared meanwhile: store what is in hand
-                        more = None
-                    if more is None:
-                        break
-                    batch.append(more)
-                messages = [
-                    (str(s.key_expr), s.payload.to_bytes(), _text(s.attachment)) for s in batch
-                ]
+                messages = self._take_waiting(subscriber, sample)
+                # a sample's payload is a zero-copy slice of the buffer (up to 64 KiB) zenoh
+                # read it into, which lives as long as the sample (service.serve.MallocTrim):
+                # copied out, no sample is kept, also not while the loop waits for the next
+                del sample
                 try:
                     # blocks while the batch before is still being committed: back-pressure
                     checked.put(self.ingestor.check_many(messages))
                 except Exception:  # a bug must not stop the subscriber
                     log.exception(
-                        "zenoh: checking %d message(s) (%s, ...) failed", len(batch), messages[0][0]
+                        "zenoh: checking %d message(s) (%s, ...) failed",
+                        len(messages),
+                        messages[0][0],
                     )
         finally:
             checked.put(None)  # the committing thread ends after what is queued
+
+    def _take_waiting(self, subscriber, first) -> list[tuple[str, bytes, str | None]]:
+        """``(key, payload, token)`` of ``first`` and of every sample already waiting in the
+        channel (up to the capacity: one transaction), payloads copied out of the samples."""
+        samples = [first]
+        while len(samples) < self.capacity:
+            try:
+                more = subscriber.try_recv()
+            except Exception:  # undeclared meanwhile: store what is in hand
+                more = None
+            if more is None:
+                break
+            samples.append(more)
+        return [(str(s.key_expr), s.payload.to_bytes(), _text(s.attachment)) for s in samples]
 
     def _commit(self, checked: queue.Queue) -> None:
         """Commit the checked batches in order (:meth:`Ingestor.store_checked`) until the end."""
