@@ -28,21 +28,30 @@ memory, nothing lost. For ``--phones N --minutes M [--transport zenoh|http] [--b
    latency = commit time - send time. A chunk not seen within ``SEEN_WINDOW_S`` of its send
    drops out of the poll window; it still counts as stored if the final count finds it
    (``late_unmeasured``);
-4. every ``RSS_EVERY_S`` (10 s) the serve process's ``VmRSS`` (``/proc/<pid>/status``) and
-   its open file descriptors (entries of ``/proc/<pid>/fd``);
+4. every ``RSS_EVERY_S`` (10 s) the serve process's ``VmRSS`` and its two parts
+   ``RssAnon`` (heaps, arenas, anonymous maps: what the process allocated) and ``RssFile``
+   (mapped files: the interpreter, the libraries), from ``/proc/<pid>/status`` (the rest
+   of ``VmRSS`` is ``RssShmem``, shared memory), and its open file descriptors (entries of
+   ``/proc/<pid>/fd``);
 5. after the last second, wait until every chunk is seen (or nothing new for ``STALL_S``),
    then count every ``(device_id, seq)`` in the store (:func:`bench.ingest.stored_keys`).
 
 Per bucket of ``--bucket-min`` minutes (by send time): chunks sent, stored, lost, latency
-p50/p99/max, RSS min/max/last, FDs min/max/last. Pass criteria (:func:`verdicts`):
+p50/p99/max, RSS (and RssAnon, RssFile) min/max/last, FDs min/max/last. Pass criteria
+(:func:`verdicts`):
 
 - latency flat: the last bucket's p99 is within 2x of the first bucket's p99, or within
   +100 ms of it;
 - RSS flat: over every sample after the first bucket (warm-up), max <= 1.10 x min;
 - zero loss: every chunk sent is in the store at the end.
 
+Reported with the RSS verdict, not judged: the RSS slope, MiB per hour, the least-squares
+line through the same samples (RELIABILITY_TESTS A6): a leak shows as a slope that a
+short run's 10 % band may still hide.
+
 The last line printed is ``soak transport=<t> phones=<N> minutes=<M> sent=<n> stored=<n>
-lost=<n> p99_first_ms=<x> p99_last_ms=<y> rss_mib_min=<a> rss_mib_max=<b> verdict=PASS|FAIL``.
+lost=<n> p99_first_ms=<x> p99_last_ms=<y> rss_mib_min=<a> rss_mib_max=<b>
+rss_slope_mib_per_h=<s> verdict=PASS|FAIL``.
 Each run is merged into bench/results/soak.json under its label; bench/results/soak.md is
 rewritten from it, with the machine (:func:`bench.ingest.describe_machine`, which extends
 :func:`bench.assess.machine`) and the exact command.
@@ -76,7 +85,6 @@ from bench.ingest import (
     describe_machine,
     phones_of,
     register,
-    rss_kib,
     serve,
     stored_keys,
 )
@@ -85,7 +93,11 @@ from bench.paths import RESULTS_DIR, save_run
 POLL_S = 0.1
 """Interval of the store poll that finds commit times over zenoh, s (the latency resolution)."""
 RSS_EVERY_S = 10.0
-"""Interval of the serve's VmRSS and FD count samples, s."""
+"""Interval of the serve's memory and FD count samples, s."""
+MEMORY_FIELDS = {"VmRSS": "rss_kib", "RssAnon": "anon_kib", "RssFile": "file_kib"}
+"""``/proc/<pid>/status`` fields sampled (KiB) and their keys in a sample."""
+MEMORY_COLUMNS = (("rss_kib", "rss_mib"), ("anon_kib", "anon_mib"), ("file_kib", "file_mib"))
+"""Sample keys (KiB) and the bucket statistics' names (MiB)."""
 SEEN_WINDOW_S = 60.0
 """A chunk unseen this long after its send leaves the poll window (still counted at the end)."""
 WINDOW_MARGIN_S = 0.5
@@ -97,7 +109,8 @@ RSS_TOLERANCE = 0.10
 LAST_LINE = (
     "soak transport={transport} phones={phones} minutes={minutes:g} sent={sent} "
     "stored={stored} lost={lost} p99_first_ms={p99_first} p99_last_ms={p99_last} "
-    "rss_mib_min={rss_min} rss_mib_max={rss_max} verdict={verdict}"
+    "rss_mib_min={rss_min} rss_mib_max={rss_max} rss_slope_mib_per_h={rss_slope} "
+    "verdict={verdict}"
 )
 
 
@@ -106,6 +119,16 @@ LAST_LINE = (
 
 def _fmt(x: float | None, digits: int = 1) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _fmt_signed(x: float | None, digits: int = 1) -> str:
+    # + 0.0 turns the -0.0 of a slope a rounding error below zero into +0.0
+    return "n/a" if x is None else f"{round(x, digits) + 0.0:+.{digits}f}"
+
+
+def _min_max_last(bucket: dict, name: str, digits: int = 1, sep: str = " / ") -> str:
+    """A bucket's ``<name>_min``, ``_max`` and ``_last`` (n/a where a run has none)."""
+    return sep.join(_fmt(bucket.get(f"{name}_{w}"), digits) for w in ("min", "max", "last"))
 
 
 def bucket_stats(
@@ -123,7 +146,8 @@ def bucket_stats(
     ``send_s``, ``commit_s`` (NaN: commit not observed) and ``stored`` (bool: in the store at
     the end) are arrays of one shape, one entry per chunk; NaN ``send_s`` marks a chunk never
     sent. A chunk belongs to bucket ``floor((send - t0) / bucket_s)``. ``samples`` are
-    ``{"t_s", "rss_kib", "fds"[, "load1"]}`` readings, bucketed by ``t_s`` the same way;
+    ``{"t_s", "rss_kib", "anon_kib", "file_kib", "fds", "load1"}`` readings (the memory in
+    KiB), bucketed by ``t_s`` the same way;
     ``lag_s`` is each second's batch start minus its schedule, indexed by second from ``t0``.
     """
     send = np.asarray(send_s, dtype=float).ravel()
@@ -152,8 +176,9 @@ def bucket_stats(
             "max_ms": float(lat_ms.max()) if lat_ms.size else None,
         }
         inside = [s for s in samples if math.floor((s["t_s"] - t0) / bucket_s) == k]
-        for key, name in (("rss_kib", "rss_mib"), ("fds", "fds")):
-            values = [s[key] / (1024.0 if key == "rss_kib" else 1.0) for s in inside]
+        columns = [(key, name, 1024.0) for key, name in MEMORY_COLUMNS] + [("fds", "fds", 1.0)]
+        for key, name, scale in columns:
+            values = [s[key] / scale for s in inside]
             row[f"{name}_min"] = min(values) if values else None
             row[f"{name}_max"] = max(values) if values else None
             row[f"{name}_last"] = values[-1] if values else None
@@ -168,8 +193,20 @@ def bucket_stats(
     return out
 
 
+def rss_slope_mib_per_h(samples: list[dict], since_s: float) -> float | None:
+    """Slope of the least-squares line through the VmRSS samples taken at ``since_s`` or
+    later, MiB per hour; None with fewer than two."""
+    after = [s for s in samples if s["t_s"] >= since_s]
+    if len(after) < 2:
+        return None
+    t_h = np.array([s["t_s"] for s in after]) / 3600.0
+    rss_mib = np.array([s["rss_kib"] for s in after]) / 1024.0
+    return float(np.polyfit(t_h - t_h[0], rss_mib, 1)[0])
+
+
 def verdicts(buckets: list[dict], samples: list[dict], t0: float, bucket_s: float) -> dict:
-    """PASS/FAIL of the three criteria (module docstring): ``{name: {"ok", "detail"}}``."""
+    """PASS/FAIL of the three criteria (module docstring): ``{name: {"ok", "detail"}}``; the
+    RSS entry also carries ``slope_mib_per_h`` (:func:`rss_slope_mib_per_h`, not judged)."""
     first, last = buckets[0]["p99_ms"], buckets[-1]["p99_ms"]
     if first is None or last is None:
         lat = {"ok": False, "detail": "no latency measured in the first or the last bucket"}
@@ -182,6 +219,7 @@ def verdicts(buckets: list[dict], samples: list[dict], t0: float, bucket_s: floa
             f"{first + P99_SLACK_MS:.1f} ms)",
         }
     after = [s["rss_kib"] / 1024.0 for s in samples if s["t_s"] >= t0 + bucket_s]
+    slope = rss_slope_mib_per_h(samples, t0 + bucket_s)
     if not after:
         rss = {"ok": False, "detail": "no RSS sample after the first (warm-up) bucket"}
     else:
@@ -189,8 +227,10 @@ def verdicts(buckets: list[dict], samples: list[dict], t0: float, bucket_s: floa
         rss = {
             "ok": bool(hi <= (1.0 + RSS_TOLERANCE) * lo),
             "detail": f"after warm-up {lo:.1f} .. {hi:.1f} MiB over {len(after)} samples "
-            f"(+{100.0 * (hi / lo - 1.0):.1f} %, limit +{100 * RSS_TOLERANCE:.0f} %)",
+            f"(+{100.0 * (hi / lo - 1.0):.1f} %, limit +{100 * RSS_TOLERANCE:.0f} %); slope "
+            f"{_fmt_signed(slope)} MiB/h (least squares, not judged)",
         }
+    rss["slope_mib_per_h"] = slope
     sent = sum(b["sent"] for b in buckets)
     lost = sum(b["lost"] for b in buckets)
     loss = {"ok": lost == 0, "detail": f"{lost} of {sent} chunks not in the store at the end"}
@@ -213,6 +253,7 @@ def last_line(
         p99_last=_fmt(buckets[-1]["p99_ms"]),
         rss_min=_fmt(min(b["rss_mib_min"] for b in after)) if after else "n/a",
         rss_max=_fmt(max(b["rss_mib_max"] for b in after)) if after else "n/a",
+        rss_slope=_fmt_signed(checks["rss_flat"]["slope_mib_per_h"]),
         verdict="PASS" if all(c["ok"] for c in checks.values()) else "FAIL",
     )
 
@@ -251,8 +292,22 @@ def declare_publishers(sender, devices) -> None:
 # ----------------------------------------------------------------------------- probes
 
 
+def memory_kib(status_text: str) -> dict[str, int]:
+    """The :data:`MEMORY_FIELDS` of a ``/proc/<pid>/status`` text, KiB, by sample key."""
+    out = {}
+    for line in status_text.splitlines():
+        field, _, value = line.partition(":")
+        if field in MEMORY_FIELDS:
+            out[MEMORY_FIELDS[field]] = int(value.split()[0])
+    missing = [field for field, key in MEMORY_FIELDS.items() if key not in out]
+    if missing:
+        raise ValueError(f"/proc/<pid>/status has no {', '.join(missing)} (Linux >= 4.5 has)")
+    return out
+
+
 class Sampler(threading.Thread):
-    """The serve's VmRSS, its open FDs and the 1-min load average every ``RSS_EVERY_S``."""
+    """The serve's memory (:data:`MEMORY_FIELDS`), its open FDs and the 1-min load average
+    every ``RSS_EVERY_S``."""
 
     def __init__(self, pid: int) -> None:
         super().__init__(daemon=True)
@@ -262,11 +317,11 @@ class Sampler(threading.Thread):
         while True:
             try:
                 fds = len(os.listdir(f"/proc/{self.pid}/fd"))
-                rss = rss_kib(self.pid)["VmRSS"]
+                memory = memory_kib(Path(f"/proc/{self.pid}/status").read_text())
             except OSError:  # the serve exited; the run reports it
                 return
             load1 = os.getloadavg()[0]  # the machine is shared: how busy it was
-            self.samples.append({"t_s": time.time(), "rss_kib": rss, "fds": fds, "load1": load1})
+            self.samples.append({"t_s": time.time(), **memory, "fds": fds, "load1": load1})
             if self.stop.wait(RSS_EVERY_S):
                 return
 
@@ -503,14 +558,17 @@ def markdown(runs: dict[str, dict]) -> str:
         "zenoh the commit time is the first store poll (every 0.1 s, on `received_at`) that "
         "sees the row, an upper bound late by up to one poll; over http it is the answer's "
         "arrival (the service answers after commit). *lost* = sent - stored, counted per "
-        "`(device_id, seq)` in the store at the end. RSS (VmRSS) and open FDs of the serve "
+        "`(device_id, seq)` in the store at the end. RSS (VmRSS, and its parts RssAnon: "
+        "allocated memory, and RssFile: mapped files) and open FDs of the serve "
         "process are sampled every 10 s, with the machine's 1-min load average. *send lag* "
         "= how late a second's batch started against its schedule (the bench's own "
         "pacing). The machine is shared: other sessions' tests and benches ran at the same "
         "time.",
         "",
         "Criteria: p99 flat (last bucket's p99 <= 2x the first's, or <= first + 100 ms); "
-        "RSS flat (max <= 1.10 x min over the samples after the first bucket); zero loss.",
+        "RSS flat (max <= 1.10 x min over the samples after the first bucket); zero loss. "
+        "The RSS slope (least squares over the same samples, MiB/h) is reported, not judged "
+        "(runs before it was added have none, nor RssAnon/RssFile).",
     ]
     for key in sorted(runs):
         r = runs[key]
@@ -523,17 +581,17 @@ def markdown(runs: dict[str, dict]) -> str:
             f"{r['send_errors']} send errors; drain after the last second {r['drain_s']} s.",
             "",
             "| bucket (min from) | sent | stored | lost | p50 ms | p99 ms | max ms | "
-            "RSS MiB min / max / last | FDs min / max / last | send lag max ms | "
+            "RSS MiB min / max / last | RssAnon MiB min / max / last | "
+            "RssFile MiB min / max / last | FDs min / max / last | send lag max ms | "
             "load 1-min max |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for b in r["buckets"]:
             lines.append(
                 f"| {b['start_min']:g} | {b['sent']} | {b['stored']} | {b['lost']} | "
                 f"{_fmt(b['p50_ms'])} | {_fmt(b['p99_ms'])} | {_fmt(b['max_ms'])} | "
-                f"{_fmt(b['rss_mib_min'])} / {_fmt(b['rss_mib_max'])} / "
-                f"{_fmt(b['rss_mib_last'])} | {_fmt(b['fds_min'], 0)} / "
-                f"{_fmt(b['fds_max'], 0)} / {_fmt(b['fds_last'], 0)} | "
+                f"{_min_max_last(b, 'rss_mib')} | {_min_max_last(b, 'anon_mib')} | "
+                f"{_min_max_last(b, 'file_mib')} | {_min_max_last(b, 'fds', 0)} | "
                 f"{_fmt(b.get('send_lag_max_ms'))} | {_fmt(b.get('load1_max'), 2)} |"
             )
         lines.append("")
@@ -582,9 +640,10 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"bucket {b['start_min']:g} min: sent {b['sent']} stored {b['stored']} lost "
             f"{b['lost']} p50 {_fmt(b['p50_ms'])} p99 {_fmt(b['p99_ms'])} max "
-            f"{_fmt(b['max_ms'])} ms; RSS MiB {_fmt(b['rss_mib_min'])}/"
-            f"{_fmt(b['rss_mib_max'])}/{_fmt(b['rss_mib_last'])}; FDs {_fmt(b['fds_min'], 0)}/"
-            f"{_fmt(b['fds_max'], 0)}/{_fmt(b['fds_last'], 0)}; send lag max "
+            f"{_fmt(b['max_ms'])} ms; RSS MiB {_min_max_last(b, 'rss_mib', sep='/')} (anon "
+            f"{_min_max_last(b, 'anon_mib', sep='/')}, file "
+            f"{_min_max_last(b, 'file_mib', sep='/')}); FDs "
+            f"{_min_max_last(b, 'fds', 0, sep='/')}; send lag max "
             f"{_fmt(b.get('send_lag_max_ms'))} ms; load max {_fmt(b.get('load1_max'), 2)}",
             flush=True,
         )

@@ -15,7 +15,9 @@ from bench.soak import (
     CommitPoller,
     bucket_stats,
     last_line,
+    memory_kib,
     parse_args,
+    rss_slope_mib_per_h,
     second_of_frames,
     verdicts,
 )
@@ -32,8 +34,16 @@ def _run(latency_s: np.ndarray, stored: np.ndarray | None = None, seconds: int =
 
 
 def _samples(rss_mib: list[float], every_s: float = 1.0) -> list[dict]:
+    """VmRSS as given, of which 60 MiB mapped files and the rest anonymous."""
     return [
-        {"t_s": T0 + i * every_s, "rss_kib": round(m * 1024), "fds": 40 + i, "load1": 1.0 + i}
+        {
+            "t_s": T0 + i * every_s,
+            "rss_kib": round(m * 1024),
+            "anon_kib": round((m - 60.0) * 1024),
+            "file_kib": 60 * 1024,
+            "fds": 40 + i,
+            "load1": 1.0 + i,
+        }
         for i, m in enumerate(rss_mib)
     ]
 
@@ -58,6 +68,12 @@ def test_bucket_stats_counts_and_percentiles_per_bucket():
         101.0,
         101.0,
     )
+    assert (rows[1]["anon_mib_min"], rows[1]["anon_mib_max"], rows[1]["anon_mib_last"]) == (
+        42.0,
+        43.0,
+        43.0,
+    )
+    assert (rows[1]["file_mib_min"], rows[1]["file_mib_max"]) == (60.0, 60.0)
     assert (rows[1]["fds_min"], rows[1]["fds_max"], rows[1]["fds_last"]) == (42, 43, 43)
     assert [r["load1_max"] for r in rows] == [2.0, 4.0]
 
@@ -121,6 +137,39 @@ def test_rss_rule_ignores_the_warm_up_bucket_and_allows_10_percent():
     assert verdicts(_buckets(10, 10), _samples([50]), T0, 2.0)["rss_flat"]["ok"] is False
 
 
+def test_rss_slope_is_the_least_squares_line_after_the_warm_up():
+    # warm-up at 50 MiB, then +1 MiB every 10 s with +-0.5 MiB of alternating noise
+    rss = [50.0, 50.0] + [100.0 + i + (0.5 if i % 2 else -0.5) for i in range(30)]
+    samples = _samples(rss, every_s=10.0)
+    t = np.arange(30) * 10.0 / 3600.0
+    expected = np.polyfit(t, rss[2:], 1)[0]
+    assert rss_slope_mib_per_h(samples, T0 + 20.0) == pytest.approx(expected)
+    assert expected == pytest.approx(360.0, rel=0.01)  # 1 MiB per 10 s
+    checks = verdicts(_buckets(10, 10), samples, T0, 20.0)
+    assert checks["rss_flat"]["slope_mib_per_h"] == pytest.approx(expected)
+    assert f"slope {expected:+.1f} MiB/h" in checks["rss_flat"]["detail"]
+    assert checks["rss_flat"]["ok"] is False  # 99.5 .. 129.5 MiB: the 10 % rule still judges
+
+
+def test_rss_slope_of_a_flat_run_is_zero_and_needs_two_samples():
+    flat = _samples([50, 100, 100, 100])
+    assert rss_slope_mib_per_h(flat, T0 + 1.0) == pytest.approx(0.0, abs=1e-9)
+    assert rss_slope_mib_per_h(flat, T0 + 3.0) is None
+    assert (
+        verdicts(_buckets(10, 10), _samples([50]), T0, 2.0)["rss_flat"]["slope_mib_per_h"] is None
+    )
+
+
+def test_memory_kib_reads_vmrss_rssanon_and_rssfile():
+    status = (
+        "Name:\tpython\nVmHWM:\t  300000 kB\nVmRSS:\t  240000 kB\n"
+        "RssAnon:\t  150000 kB\nRssFile:\t   70000 kB\nRssShmem:\t   20000 kB\nThreads:\t25\n"
+    )
+    assert memory_kib(status) == {"rss_kib": 240000, "anon_kib": 150000, "file_kib": 70000}
+    with pytest.raises(ValueError, match="RssAnon, RssFile"):
+        memory_kib("VmRSS:\t  240000 kB\n")
+
+
 def test_loss_rule_and_verdict_in_the_last_line():
     good = _buckets(10.0, 12.0)
     checks = verdicts(good, _samples([100, 100, 100]), T0, 1.0)
@@ -128,7 +177,8 @@ def test_loss_rule_and_verdict_in_the_last_line():
     line = last_line("zenoh", 2, 2.0, good, checks)
     assert line == (
         "soak transport=zenoh phones=2 minutes=2 sent=20 stored=20 lost=0 p99_first_ms=10.0 "
-        "p99_last_ms=12.0 rss_mib_min=102.0 rss_mib_max=104.0 verdict=PASS"
+        "p99_last_ms=12.0 rss_mib_min=102.0 rss_mib_max=104.0 rss_slope_mib_per_h=+0.0 "
+        "verdict=PASS"
     )
     lossy = _buckets(10.0, 12.0, lost=(0, 1))
     checks = verdicts(lossy, _samples([100, 100, 100]), T0, 1.0)
@@ -142,7 +192,10 @@ def test_last_line_without_measurements_says_n_a():
     for b in empty:
         b["rss_mib_min"] = b["rss_mib_max"] = None
     line = last_line("zenoh", 1, 2.0, empty, verdicts(empty, [], T0, 1.0))
-    assert "p99_first_ms=n/a p99_last_ms=n/a rss_mib_min=n/a rss_mib_max=n/a verdict=FAIL" in line
+    assert (
+        "p99_first_ms=n/a p99_last_ms=n/a rss_mib_min=n/a rss_mib_max=n/a "
+        "rss_slope_mib_per_h=n/a verdict=FAIL"
+    ) in line
 
 
 def test_second_of_frames_is_one_second_at_200_hz_ending_at_the_send():
