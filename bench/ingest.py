@@ -27,7 +27,11 @@ For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
    ``ratio`` = service / baseline;
 6. the serve process's ``VmRSS`` (``/proc/<pid>/status``) after registration (0 phones have
    sent) and each time another group of phones has sent, and its ``VmHWM`` (peak) at the
-   end: memory per 1,000 phones buffered by the workers.
+   end: memory per 1,000 phones buffered by the workers;
+7. after the last commit, the serve's CPU time (``/proc/<pid>/stat``) polled until it is idle
+   (:func:`wait_idle`: the workers have run every queued chunk through the detectors):
+   ``end_to_end_chunks_per_s`` = stored / (first send -> idle), the rate the whole service
+   sustains, and the serve's CPU seconds per stored chunk (ingest, store and workers).
 
 The last line printed is
 ``ingest transport=<t> phones=<N> chunks=<sent> stored=<stored> lost=<sent-stored>
@@ -70,6 +74,10 @@ POLL_S = 0.01
 """Interval of the store poll that finds the last commit over zenoh, s."""
 STALL_S = 15.0
 """Stop waiting for more stored chunks after this long without progress, s."""
+IDLE_WINDOW_S = 0.5
+IDLE_CPU_SHARE = 0.1
+"""The serve counts as idle (workers caught up) while it uses under this share of one core
+over :data:`IDLE_WINDOW_S` (its idle ticks take about 1 %)."""
 STARTUP_S = 120.0
 PYTHON = sys.executable
 RATE_LIMITS_OFF = {"QUAKETAG_INGEST_RATE_CHUNKS_PER_S": "0", "QUAKETAG_ENROLL_RATE_PER_MIN": "0"}
@@ -167,6 +175,35 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used, all its threads, also those that ended
+    (``/proc/<pid>/stat`` fields 14 and 15)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_idle(pid: int) -> float:
+    """Poll the serve's CPU time until it stays below :data:`IDLE_CPU_SHARE` of a core for
+    :data:`IDLE_WINDOW_S` (or :data:`STALL_S` passed); the time its work ended.
+
+    After the last commit the workers may still be running the stored chunks through the
+    detectors (their queue holds :data:`service.workers.manager.QUEUE_SIZE` messages): the
+    serve going idle is when they have caught up.
+    """
+    start = time.time()
+    samples = [(start, cpu_s(pid))]
+    while True:
+        time.sleep(POLL_S * 5)
+        now, cpu = time.time(), cpu_s(pid)
+        samples.append((now, cpu))
+        window = [(t, c) for t, c in samples if t >= now - IDLE_WINDOW_S]
+        t0, c0 = window[0]
+        if now - t0 >= IDLE_WINDOW_S * 0.9 and (cpu - c0) < IDLE_CPU_SHARE * (now - t0):
+            return t0
+        if now - start > STALL_S:
+            return now
 
 
 def rss_kib(pid: int) -> dict[str, int]:
@@ -509,6 +546,7 @@ def run(args: argparse.Namespace) -> dict:
                 DeviceRef(p.device_id, p.building_id, p.floor, tokens[p.device_id]) for p in phones
             ]
             rss_before = rss_kib(svc["pid"])
+            cpu_before, own_before = cpu_s(svc["pid"]), cpu_s(os.getpid())
             print(
                 f"serve pid {svc['pid']}: {len(devices)} devices registered in {register_s:.1f} s; "
                 f"sending {sent} chunks over {args.transport}",
@@ -528,6 +566,9 @@ def run(args: argparse.Namespace) -> dict:
                     result, acknowledged = send_http(
                         svc["api"], devices, frames, args.rss_group, args.http_clients, svc["pid"]
                     )
+                cpu_committed, own_committed = cpu_s(svc["pid"]), cpu_s(os.getpid())
+                t_idle = wait_idle(svc["pid"])
+                cpu_idle = cpu_s(svc["pid"])
                 rss_after = rss_kib(svc["pid"])
                 keys = stored_keys(engine)
             finally:
@@ -541,6 +582,15 @@ def run(args: argparse.Namespace) -> dict:
     elapsed = result.t_end - result.t_start
     rate = stored / elapsed
     print(f"service: {stored}/{sent} stored in {elapsed:.2f} s = {rate:.0f} chunks/s", flush=True)
+    # the end-to-end rate: first send until the serve went idle (its workers caught up)
+    idle_s = max(t_idle, result.t_end) - result.t_start
+    serve_cpu = cpu_idle - cpu_before
+    print(
+        f"serve idle {idle_s - elapsed:.2f} s after the last commit: {stored / idle_s:.0f} "
+        f"chunks/s end to end; serve CPU {serve_cpu:.2f} s = "
+        f"{1e6 * serve_cpu / max(stored, 1):.0f} us per chunk",
+        flush=True,
+    )
     if args.transport == "zenoh":
         raw = raw_zenoh(devices, frames, args.rss_group)
     else:
@@ -567,6 +617,12 @@ def run(args: argparse.Namespace) -> dict:
         "elapsed_s": round(elapsed, 3),
         "send_s": round(result.t_sent - result.t_start, 3),
         "chunks_per_s": round(rate, 1),
+        "idle_after_commit_s": round(idle_s - elapsed, 3),
+        "end_to_end_chunks_per_s": round(stored / idle_s, 1),
+        "serve_cpu_s_to_commit": round(cpu_committed - cpu_before, 2),
+        "serve_cpu_s_to_idle": round(serve_cpu, 2),
+        "serve_cpu_us_per_chunk": round(1e6 * serve_cpu / max(stored, 1), 1),
+        "bench_cpu_s_to_commit": round(own_committed - own_before, 2),
         "raw_chunks_per_s": round(raw, 1),
         "ratio": round(rate / raw, 3) if raw else 0.0,
         "register_s": round(register_s, 2),
@@ -615,6 +671,12 @@ def describe_machine() -> dict:
 # ----------------------------------------------------------------------------- report
 
 
+def _measured(run: dict, key: str) -> str:
+    """A run's figure rounded for the table, or a dash for a run saved before it was measured."""
+    value = run.get(key)
+    return "-" if value is None else f"{value:.0f}"
+
+
 def markdown(runs: dict[str, dict]) -> str:
     lines = [
         "# Ingest throughput: phones' 1-s chunks into `quaketag serve`",
@@ -631,9 +693,18 @@ def markdown(runs: dict[str, dict]) -> str:
         "the per-1,000-phones figure is that growth over N/1000 (each phone has T s "
         "buffered by the workers; VmRSS also holds what the allocator keeps).",
         "",
+        "*End to end* = stored / (first send -> the serve idle again): after the last "
+        "commit the workers may still be running queued chunks through the detectors (their "
+        "queue holds 10,000 messages, one per device and zenoh batch, so a run of 10,000 "
+        "chunks can be committed before the workers are done with it); the serve counts as "
+        "idle once it uses under 10 % of a core over 0.5 s. *Serve CPU* = the serve "
+        "process's user + system CPU seconds from the first send to idle, per stored chunk "
+        "(all threads: ingest, store, workers). A dash: the run predates the measure.",
+        "",
         "| run | phones x s | sent | stored | lost | chunks/s | raw chunks/s | ratio | "
-        "issue target | RSS MiB start -> end (peak) | RSS MiB / 1000 phones |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "issue target | end to end chunks/s | serve CPU us/chunk | "
+        "RSS MiB start -> end (peak) | RSS MiB / 1000 phones |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in sorted(runs):
         r = runs[key]
@@ -644,6 +715,8 @@ def markdown(runs: dict[str, dict]) -> str:
             f"| {key} | {r['phones']} x {r['seconds']} | "
             f"{r['sent']} | {r['stored']} | {r['lost']} | **{r['chunks_per_s']:.0f}** | "
             f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f} | {verdict(r)} | "
+            f"{_measured(r, 'end_to_end_chunks_per_s')} | "
+            f"{_measured(r, 'serve_cpu_us_per_chunk')} | "
             f"{start:.0f} -> {end:.0f} ({peak:.0f}) | {r['rss_mib_per_1000_phones']:.1f} |"
         )
     pairs = [(key, key[: -len("-api")]) for key in sorted(runs) if key.endswith("-api")]

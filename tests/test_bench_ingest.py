@@ -9,7 +9,13 @@ files), never a speed.
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
+import time
+
+import pytest
 
 from bench import ingest
 
@@ -62,3 +68,27 @@ def test_a_tiny_zenoh_run_stores_every_chunk_and_ends_with_the_last_line(tmp_pat
     assert run["rss_kib_steps"][0]["phones_sent"] == 0
     assert run["rss_kib_end"]["VmHWM"] >= run["rss_kib_end"]["VmRSS"] > 0
     assert "| zenoh-sqlite-3x2 | 3 x 2 | 6 | 6 | 0 |" in (tmp_path / "ingest.md").read_text()
+    # the end-to-end rate runs to the serve going idle, so it never beats the stored rate
+    assert 0 < run["end_to_end_chunks_per_s"] <= run["chunks_per_s"]
+    assert run["serve_cpu_s_to_idle"] >= run["serve_cpu_s_to_commit"] >= 0
+    assert run["serve_cpu_us_per_chunk"] == pytest.approx(
+        1e6 * run["serve_cpu_s_to_idle"] / run["stored"], abs=0.1
+    )
+
+
+def test_cpu_seconds_grow_with_work_and_idle_is_found_after_it():
+    pid = os.getpid()
+    before = ingest.cpu_s(pid)
+    t_end = time.time() + 0.3
+    while time.time() < t_end:  # busy for 0.3 s
+        pass
+    assert ingest.cpu_s(pid) - before >= 0.2
+    # a process that only sleeps is idle at once: the window starts where polling began
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        time.sleep(0.5)  # past the interpreter's start-up
+        t0 = time.time()
+        assert ingest.wait_idle(sleeper.pid) - t0 < 1.0
+    finally:
+        sleeper.kill()
+        sleeper.wait()
