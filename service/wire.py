@@ -215,6 +215,11 @@ class Frame:
         )
         return frame
 
+    @classmethod
+    def of_stored(cls, device_id: str, seq: int, payload: bytes) -> Frame:
+        """A chunk read back from the store: :meth:`payload` ``payload``, arrays over it."""
+        return cls._of_payload(FrameKind.CHUNK, device_id, seq, payload)
+
     def payload(self) -> bytes:
         """The stored form: n int64 stamps, then n x 3 float32 samples (little-endian)."""
         payload = self.__dict__.get("_payload")

@@ -564,6 +564,39 @@ def chunks_in_range(
     return list(session.scalars(query.order_by(Chunk.seq)))
 
 
+def chunk_frames(session: Session, keys: Iterable[tuple[str, int]]) -> dict[str, list[Frame]]:
+    """The stored chunks of ``(device_id, seq)`` keys as frames: ``{device_id: frames}`` in
+    seq order, keys not stored left out.
+
+    What a ``quaketag worker`` reads every poll (thousands of chunks under load): the
+    driver's own query, as :func:`_store_chunks_once`'s lookup (devices IN and seqs IN,
+    kept to the keys asked for), and frames over the stored payloads
+    (:meth:`~service.wire.Frame.of_stored`), without an ORM object per chunk, which was
+    most of a worker's time per chunk.
+    """
+    wanted = set(keys)
+    devices = sorted({d for d, _ in wanted})
+    seqs = sorted({seq for _, seq in wanted})
+    conn, mark = session.connection(), _placeholder(session)
+    out: dict[str, list[Frame]] = {}
+    for i in range(0, len(devices), STORED_LOOKUP_BATCH):
+        for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
+            some_devices = devices[i : i + STORED_LOOKUP_BATCH]
+            some_seqs = seqs[j : j + STORED_LOOKUP_BATCH]
+            sql = (
+                f"SELECT device_id, seq, payload FROM {Chunk.__tablename__} "
+                f"WHERE device_id IN {_marks(mark, len(some_devices))} "
+                f"AND seq IN {_marks(mark, len(some_seqs))}"
+            )
+            for device_id, seq, payload in conn.exec_driver_sql(sql, (*some_devices, *some_seqs)):
+                if (device_id, seq) in wanted:
+                    frame = Frame.of_stored(device_id, seq, bytes(payload))
+                    out.setdefault(device_id, []).append(frame)
+    for frames in out.values():
+        frames.sort(key=lambda f: f.seq)
+    return out
+
+
 def stored_seqs(session: Session, device_id: str) -> list[int]:
     """Every stored seq of a device, ascending (for gap reports and resume)."""
     return list(

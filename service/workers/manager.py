@@ -182,8 +182,8 @@ class Workers:
     ) -> list[tuple[DeviceInfo, list[Frame]]]:
         """The plan's history (:func:`recovery.history`) as the worker thread takes it."""
         return [
-            (DeviceInfo.of(device), recovery.frames(chunks))
-            for device, chunks in recovery.history(
+            (DeviceInfo.of(device), frames)
+            for device, frames in recovery.history(
                 session, plan.building_id, received_since=since, from_ns=plan.history_from_ns
             )
         ]

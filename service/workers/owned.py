@@ -351,23 +351,14 @@ class StorePoller:
         self.last_fed[building_id] = time.monotonic()
 
     def _feed(self, session: Session, building_id: str, keys: list[tuple[str, int]]) -> None:
-        by_device: dict[str, list[int]] = defaultdict(list)
-        for device_id, seq in keys:
-            by_device[device_id].append(seq)
-        for device_id, seqs in by_device.items():
-            device = session.get(Device, device_id)
-            chunks = session.scalars(
-                select(Chunk)
-                .where(Chunk.device_id == device_id, Chunk.seq.in_(seqs))
-                .order_by(Chunk.seq)
-            ).all()
-            self._send(device, chunks, building_id)
-
-    def _send(self, device: Device | None, chunks, building_id: str) -> None:
-        if device is None or not chunks:
+        """The building's new chunks to the workers, device by device in seq order."""
+        frames_of = repository.chunk_frames(session, keys)
+        if not frames_of:
             return
-        self.workers.on_ingest(device, recovery.frames(chunks))
-        self.last_fed[building_id] = time.monotonic()
+        devices = session.scalars(select(Device).where(Device.device_id.in_(list(frames_of))))
+        for device in sorted(devices, key=lambda d: d.device_id):
+            self.workers.on_ingest(device, frames_of[device.device_id])
+            self.last_fed[building_id] = time.monotonic()
 
     def _release_idle(self, session: Session, now: datetime) -> None:
         """Give back buildings with nothing left to follow (their worker state is gone)."""

@@ -39,7 +39,7 @@ from sqlalchemy.orm import Session
 from pipeline.units import NS_PER_S
 from service.store import repository
 from service.store.models import Chunk, Device, Event
-from service.wire import Frame, FrameKind, decode_payload
+from service.wire import Frame
 from service.workers.building import WorkerConfig
 
 UNFINISHED = ("open", "closed")
@@ -113,30 +113,23 @@ def buildings_to_recover(session: Session, received_since: datetime) -> list[str
 
 def history(
     session: Session, building_id: str, *, received_since: datetime, from_ns: int | None
-) -> list[tuple[Device, list[Chunk]]]:
-    """Per device of the building, its chunks to feed again (module docstring), in seq order."""
-    out = []
-    for device in repository.devices_of_building(session, building_id):
-        condition = Chunk.received_at >= received_since
-        if from_ns is not None:
-            condition = or_(condition, Chunk.t_last_ns >= from_ns)
-        chunks = session.scalars(
-            select(Chunk).where(Chunk.device_id == device.device_id, condition).order_by(Chunk.seq)
-        ).all()
-        if chunks:
-            out.append((device, list(chunks)))
-    return out
+) -> list[tuple[Device, list[Frame]]]:
+    """Per device of the building, its chunks to feed again (module docstring), in seq order:
+    the keys from one query over the building's devices, the frames through
+    :func:`~service.store.repository.chunk_frames` (no ORM object per chunk)."""
+    devices = repository.devices_of_building(session, building_id)
+    condition = Chunk.received_at >= received_since
+    if from_ns is not None:
+        condition = or_(condition, Chunk.t_last_ns >= from_ns)
+    keys = session.execute(
+        select(Chunk.device_id, Chunk.seq).where(
+            Chunk.device_id.in_([d.device_id for d in devices]), condition
+        )
+    ).all()
+    frames_of = repository.chunk_frames(session, [tuple(k) for k in keys]) if keys else {}
+    return [(d, frames_of[d.device_id]) for d in devices if d.device_id in frames_of]
 
 
 def received_since(now: datetime, config: WorkerConfig) -> datetime:
     """The receive-time horizon of the history: ``buffer_s`` before ``now``."""
     return now - timedelta(seconds=config.buffer_s)
-
-
-def frames(chunks: list[Chunk]) -> list[Frame]:
-    """Stored chunks as the wire frames ingest handed on."""
-    out = []
-    for chunk in chunks:
-        time_ns, acc = decode_payload(chunk.payload, chunk.n_samples)
-        out.append(Frame(FrameKind.CHUNK, chunk.device_id, chunk.seq, time_ns, acc))
-    return out
