@@ -31,7 +31,8 @@ For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
 7. after the last commit, the serve's CPU time (``/proc/<pid>/stat``) polled until it is idle
    (:func:`wait_idle`: the workers have run every queued chunk through the detectors):
    ``end_to_end_chunks_per_s`` = stored / (first send -> idle), the rate the whole service
-   sustains, and the serve's CPU seconds per stored chunk (ingest, store and workers).
+   sustains, and the serve's CPU seconds per stored chunk (ingest, store and workers;
+   with ``--serve api+worker`` the api's and its one worker process's together).
 
 The last line printed is
 ``ingest transport=<t> phones=<N> chunks=<sent> stored=<stored> lost=<sent-stored>
@@ -184,19 +185,26 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def wait_idle(pid: int) -> float:
-    """Poll the serve's CPU time until it stays below :data:`IDLE_CPU_SHARE` of a core for
-    :data:`IDLE_WINDOW_S` (or :data:`STALL_S` passed); the time its work ended.
+def cpu_of(pids: Sequence[int]) -> float:
+    """:func:`cpu_s` summed over processes (the serve, or the api and its worker)."""
+    return sum(cpu_s(pid) for pid in pids)
+
+
+def wait_idle(pids: Sequence[int]) -> float:
+    """Poll the CPU time of ``pids`` (the serve, or the api and its worker) until together
+    they stay below :data:`IDLE_CPU_SHARE` of a core for :data:`IDLE_WINDOW_S` (or
+    :data:`STALL_S` passed); the time their work ended.
 
     After the last commit the workers may still be running the stored chunks through the
-    detectors (their queue holds :data:`service.workers.manager.QUEUE_SIZE` messages): the
-    serve going idle is when they have caught up.
+    detectors (the serve's queue holds :data:`service.workers.manager.QUEUE_SIZE`
+    messages; a ``quaketag worker`` reads them from the store every ``worker_poll_s``):
+    going idle is when they have caught up.
     """
     start = time.time()
-    samples = [(start, cpu_s(pid))]
+    samples = [(start, cpu_of(pids))]
     while True:
         time.sleep(POLL_S * 5)
-        now, cpu = time.time(), cpu_s(pid)
+        now, cpu = time.time(), cpu_of(pids)
         samples.append((now, cpu))
         window = [(t, c) for t, c in samples if t >= now - IDLE_WINDOW_S]
         t0, c0 = window[0]
@@ -220,13 +228,16 @@ def rss_kib(pid: int) -> dict[str, int]:
 def serve(
     database_url: str | None, data_dir: Path, env: dict[str, str], command: str = "serve"
 ) -> Iterator[dict]:
-    """A running ``quaketag serve`` (or ``api``): yields ``{pid, api, zenoh, command, log}``."""
+    """A running ``quaketag serve`` (or ``api``, or ``api+worker``: the scale-out topology,
+    ``quaketag api`` and one ``quaketag worker`` on the same database): yields ``{pid,
+    pids, api, zenoh, command, log}``, ``pid`` the process that ingests, ``pids`` all."""
     port, zport = free_port(), free_port()
+    with_worker = command == "api+worker"
     cmd = [
         PYTHON,
         "-m",
         "service.cli",
-        command,
+        "api" if with_worker else command,
         "--port",
         str(port),
         "--zenoh-listen",
@@ -237,28 +248,44 @@ def serve(
     if database_url:
         cmd += ["--database-url", database_url]
     log_path = data_dir / "serve.log"
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    procs = [_started(cmd, env, log_path, "REST on")]
     try:
-        deadline = time.monotonic() + STARTUP_S
-        while "REST on" not in log_path.read_text():
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"quaketag serve did not start:\n{log_path.read_text()}")
-            time.sleep(0.1)
+        commands = [cmd]
+        if with_worker:  # after the api: it migrates the database on start
+            url = database_url or f"sqlite:///{data_dir}/quaketag.db"
+            worker = [PYTHON, "-m", "service.cli", "worker", "--database-url", url]
+            procs.append(_started(worker, env, data_dir / "worker.log", "polling the store"))
+            commands.append(worker)
         yield {
-            "pid": proc.pid,
+            "pid": procs[0].pid,
+            "pids": [p.pid for p in procs],
             "api": f"http://127.0.0.1:{port}",
             "zenoh": f"tcp/127.0.0.1:{zport}",
-            "command": shlex.join(["python", *cmd[1:]]),
+            "command": " & ".join(shlex.join(["python", *c[1:]]) for c in commands),
             "log": log_path,
         }
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
+        for proc in reversed(procs):
+            proc.terminate()
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _started(cmd: list[str], env: dict[str, str], log_path: Path, ready: str) -> subprocess.Popen:
+    """``cmd`` started with its output in ``log_path``, once the log shows ``ready``."""
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + STARTUP_S
+    while ready not in log_path.read_text():
+        if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
             proc.wait()
+            raise RuntimeError(f"{shlex.join(cmd[2:4])} did not start:\n{log_path.read_text()}")
+        time.sleep(0.1)
+    return proc
 
 
 RAW_ZENOH = r"""
@@ -546,7 +573,8 @@ def run(args: argparse.Namespace) -> dict:
                 DeviceRef(p.device_id, p.building_id, p.floor, tokens[p.device_id]) for p in phones
             ]
             rss_before = rss_kib(svc["pid"])
-            cpu_before, own_before = cpu_s(svc["pid"]), cpu_s(os.getpid())
+            cpu_before, own_before = cpu_of(svc["pids"]), cpu_s(os.getpid())
+            each_before = [cpu_s(pid) for pid in svc["pids"]]
             print(
                 f"serve pid {svc['pid']}: {len(devices)} devices registered in {register_s:.1f} s; "
                 f"sending {sent} chunks over {args.transport}",
@@ -566,14 +594,19 @@ def run(args: argparse.Namespace) -> dict:
                     result, acknowledged = send_http(
                         svc["api"], devices, frames, args.rss_group, args.http_clients, svc["pid"]
                     )
-                cpu_committed, own_committed = cpu_s(svc["pid"]), cpu_s(os.getpid())
-                t_idle = wait_idle(svc["pid"])
-                cpu_idle = cpu_s(svc["pid"])
+                cpu_committed, own_committed = cpu_of(svc["pids"]), cpu_s(os.getpid())
+                t_idle = wait_idle(svc["pids"])
+                cpu_idle = cpu_of(svc["pids"])
+                each_cpu = [cpu_s(pid) - c for pid, c in zip(svc["pids"], each_before, strict=True)]
                 rss_after = rss_kib(svc["pid"])
                 keys = stored_keys(engine)
             finally:
                 engine.dispose()
-            serve_log = svc["log"].read_text()
+            serve_log = "".join(
+                log.read_text()
+                for log in (svc["log"], svc["log"].with_name("worker.log"))
+                if log.exists()
+            )
             command = svc["command"]
     expected = {(d, s) for d in frames for s in range(args.seconds)}
     stored = len(keys & expected)
@@ -622,6 +655,7 @@ def run(args: argparse.Namespace) -> dict:
         "serve_cpu_s_to_commit": round(cpu_committed - cpu_before, 2),
         "serve_cpu_s_to_idle": round(serve_cpu, 2),
         "serve_cpu_us_per_chunk": round(1e6 * serve_cpu / max(stored, 1), 1),
+        "serve_cpu_s_by_process": [round(c, 2) for c in each_cpu],
         "bench_cpu_s_to_commit": round(own_committed - own_before, 2),
         "raw_chunks_per_s": round(raw, 1),
         "ratio": round(rate / raw, 3) if raw else 0.0,
@@ -699,7 +733,9 @@ def markdown(runs: dict[str, dict]) -> str:
         "chunks can be committed before the workers are done with it); the serve counts as "
         "idle once it uses under 10 % of a core over 0.5 s. *Serve CPU* = the serve "
         "process's user + system CPU seconds from the first send to idle, per stored chunk "
-        "(all threads: ingest, store, workers). A dash: the run predates the measure.",
+        "(all threads: ingest, store, workers; for `-api+worker`, the scale-out topology of "
+        "`quaketag api` and one `quaketag worker` polling the store, both processes). A "
+        "dash: the run predates the measure.",
         "",
         "| run | phones x s | sent | stored | lost | chunks/s | raw chunks/s | ratio | "
         "issue target | end to end chunks/s | serve CPU us/chunk | "
@@ -795,9 +831,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--http-clients", type=int, default=4, help="parallel HTTP senders")
     ap.add_argument(
         "--serve",
-        choices=("serve", "api"),
+        choices=("serve", "api", "api+worker"),
         default="serve",
-        help="serve: workers included (default); api: ingest and store only, no workers",
+        help="serve: workers included (default); api: ingest and store only, no workers; "
+        "api+worker: the scale-out topology, quaketag api and one quaketag worker process",
     )
     ap.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
     ap.add_argument("--no-save", action="store_true", help="print only; write no results")

@@ -78,17 +78,33 @@ def test_a_tiny_zenoh_run_stores_every_chunk_and_ends_with_the_last_line(tmp_pat
 
 def test_cpu_seconds_grow_with_work_and_idle_is_found_after_it():
     pid = os.getpid()
-    before = ingest.cpu_s(pid)
-    t_end = time.time() + 0.3
-    while time.time() < t_end:  # busy for 0.3 s
+    before, own = ingest.cpu_s(pid), time.process_time()
+    while time.process_time() - own < 0.3:  # 0.3 s of CPU, however loaded the machine
         pass
-    assert ingest.cpu_s(pid) - before >= 0.2
+    # /proc counts in clock ticks (10 ms): the same 0.3 s, within a few ticks
+    assert ingest.cpu_s(pid) - before == pytest.approx(time.process_time() - own, abs=0.05)
     # a process that only sleeps is idle at once: the window starts where polling began
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         time.sleep(0.5)  # past the interpreter's start-up
         t0 = time.time()
-        assert ingest.wait_idle(sleeper.pid) - t0 < 1.0
+        assert ingest.wait_idle([sleeper.pid]) - t0 < 1.0
     finally:
         sleeper.kill()
         sleeper.wait()
+
+
+def test_the_scale_out_topology_runs_an_api_and_a_worker_on_one_store(tmp_path, capsys):
+    ingest.main(
+        [
+            "--phones", "3", "--seconds", "2", "--transport", "zenoh",
+            "--serve", "api+worker", "--out-dir", str(tmp_path),
+        ]
+    )  # fmt: skip
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert LAST_LINE_RE.match(last).groups()[2:5] == ("6", "6", "0"), last
+    run = json.loads((tmp_path / "ingest.json").read_text())["zenoh-sqlite-3x2-api+worker"]
+    # the api and the worker, each measured; together the run's serve CPU
+    assert len(run["serve_cpu_s_by_process"]) == 2
+    assert sum(run["serve_cpu_s_by_process"]) == pytest.approx(run["serve_cpu_s_to_idle"], abs=0.02)
+    assert " & python -m service.cli worker --database-url sqlite:///" in run["serve_command"]
