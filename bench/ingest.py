@@ -766,9 +766,17 @@ def markdown(runs: dict[str, dict]) -> str:
             "",
         ]
         for api, full in pairs:
-            a, f = runs[api]["chunks_per_s"], runs[full]["chunks_per_s"]
+            # end to end where both runs measured it: stored/s alone hides the workers' lag
+            key = (
+                "end_to_end_chunks_per_s"
+                if "end_to_end_chunks_per_s" in runs[api]
+                and "end_to_end_chunks_per_s" in runs[full]
+                else "chunks_per_s"
+            )
+            a, f = runs[api][key], runs[full][key]
+            what = "end to end" if key != "chunks_per_s" else "stored"
             lines.append(
-                f"- {full}: {f:.0f} chunks/s with the workers, {a:.0f} without "
+                f"- {full}: {f:.0f} chunks/s {what} with the workers, {a:.0f} without "
                 f"(serve / api = {f / a:.2f})"
             )
     lines += [
@@ -782,9 +790,14 @@ def markdown(runs: dict[str, dict]) -> str:
         "tick their thread takes what was queued, reads the noise windows of devices new to "
         "it in one query, and runs all the chunks through the devices' STA/LTA detectors "
         "together (a device's chunks as one piece, all devices in one vectorised call, "
-        "`service.workers.detector.process_many`). The bench's sender shares the 2 cores "
-        "with the serve, and the 1-min load average (below) says how many other processes "
-        "did too.",
+        "`service.workers.detector.process_many`). In the scale-out topology "
+        "(`-api+worker`) the worker instead reads the stored chunks back every poll (a "
+        "query for the keys received in the last 10 s, then the new ones' payloads in one "
+        "driver query, `service.store.repository.chunk_frames`) and decodes them again, "
+        "which the one-process serve hands over in memory. The bench's sender shares the "
+        "2 cores with the serve (its own CPU is `bench_cpu_s_to_commit` in the JSON, about "
+        "46 us a chunk over zenoh), and the 1-min load average (below) says how many other "
+        "processes did too.",
         "",
         "RSS of the serve process (VmRSS MiB) as phone groups finish sending:",
         "",
