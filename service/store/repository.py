@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import math
 import secrets
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -340,25 +340,11 @@ def _store_chunks_once(
     session: Session, frames_by_device: Mapping[str, Sequence[Frame]], received_at: datetime
 ) -> dict[str, IngestReport]:
     keys = {(d, f.seq) for d, frames in frames_by_device.items() for f in frames}
-    devices = sorted(frames_by_device)
-    seqs = sorted({seq for _, seq in keys})
-    stored: dict[tuple[str, int], str] = {}
-    # device IN (...) AND seq IN (...), kept to the pairs asked for: a tenth of the time of a
-    # row-value IN on SQLite. A batch's phones send about the same seqs, so the superset stays
-    # small; the lists are cut to keep under SQLite's 32,766 parameters per statement.
-    # (the driver's own query, as in devices_for_tokens)
-    conn, mark = session.connection(), _placeholder(session)
-    for i in range(0, len(devices), STORED_LOOKUP_BATCH):
-        for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
-            some_devices = devices[i : i + STORED_LOOKUP_BATCH]
-            some_seqs = seqs[j : j + STORED_LOOKUP_BATCH]
-            sql = (
-                f"SELECT device_id, seq, payload_sha256 FROM {Chunk.__tablename__} "
-                f"WHERE device_id IN {_marks(mark, len(some_devices))} "
-                f"AND seq IN {_marks(mark, len(some_seqs))}"
-            )
-            rows = conn.exec_driver_sql(sql, (*some_devices, *some_seqs))
-            stored.update({(d, seq): digest for d, seq, digest in rows if (d, seq) in keys})
+    stored: dict[tuple[str, int], str] = {
+        (d, seq): digest
+        for d, seq, digest in _chunk_rows(session, "payload_sha256", keys)
+        if (d, seq) in keys
+    }
     received = _bind_value(session, Chunk.__table__.c.received_at, received_at)
     reports: dict[str, IngestReport] = {}
     new_rows: list[tuple] = []
@@ -398,6 +384,30 @@ def _store_chunks_once(
     _insert_rows(session, Chunk.__tablename__, CHUNK_COLUMNS, new_rows)
     session.commit()
     return reports
+
+
+def _chunk_rows(session: Session, column: str, keys: set[tuple[str, int]]) -> Iterator[tuple]:
+    """``(device_id, seq, <column>)`` of the stored chunks whose device and seq are among
+    ``keys``' (a superset of the keys: the caller keeps the pairs it asked for).
+
+    ``device_id IN (...) AND seq IN (...)``: a tenth of the time of a row-value ``IN`` on
+    SQLite. A batch's phones send about the same seqs, so the superset stays small; the
+    lists are cut to keep under SQLite's 32,766 parameters per statement. The driver's own
+    query, as in :func:`devices_for_tokens`.
+    """
+    devices = sorted({d for d, _ in keys})
+    seqs = sorted({seq for _, seq in keys})
+    conn, mark = session.connection(), _placeholder(session)
+    for i in range(0, len(devices), STORED_LOOKUP_BATCH):
+        for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
+            some_devices = devices[i : i + STORED_LOOKUP_BATCH]
+            some_seqs = seqs[j : j + STORED_LOOKUP_BATCH]
+            sql = (
+                f"SELECT device_id, seq, {column} FROM {Chunk.__tablename__} "
+                f"WHERE device_id IN {_marks(mark, len(some_devices))} "
+                f"AND seq IN {_marks(mark, len(some_seqs))}"
+            )
+            yield from conn.exec_driver_sql(sql, (*some_devices, *some_seqs))
 
 
 CHUNK_COLUMNS = (
@@ -569,29 +579,16 @@ def chunk_frames(session: Session, keys: Iterable[tuple[str, int]]) -> dict[str,
     seq order, keys not stored left out.
 
     What a ``quaketag worker`` reads every poll (thousands of chunks under load): the
-    driver's own query, as :func:`_store_chunks_once`'s lookup (devices IN and seqs IN,
-    kept to the keys asked for), and frames over the stored payloads
+    ingest's stored-key lookup (:func:`_chunk_rows`) and frames over the stored payloads
     (:meth:`~service.wire.Frame.of_stored`), without an ORM object per chunk, which was
     most of a worker's time per chunk.
     """
     wanted = set(keys)
-    devices = sorted({d for d, _ in wanted})
-    seqs = sorted({seq for _, seq in wanted})
-    conn, mark = session.connection(), _placeholder(session)
     out: dict[str, list[Frame]] = {}
-    for i in range(0, len(devices), STORED_LOOKUP_BATCH):
-        for j in range(0, len(seqs), STORED_LOOKUP_BATCH):
-            some_devices = devices[i : i + STORED_LOOKUP_BATCH]
-            some_seqs = seqs[j : j + STORED_LOOKUP_BATCH]
-            sql = (
-                f"SELECT device_id, seq, payload FROM {Chunk.__tablename__} "
-                f"WHERE device_id IN {_marks(mark, len(some_devices))} "
-                f"AND seq IN {_marks(mark, len(some_seqs))}"
-            )
-            for device_id, seq, payload in conn.exec_driver_sql(sql, (*some_devices, *some_seqs)):
-                if (device_id, seq) in wanted:
-                    frame = Frame.of_stored(device_id, seq, bytes(payload))
-                    out.setdefault(device_id, []).append(frame)
+    for device_id, seq, payload in _chunk_rows(session, "payload", wanted):
+        if (device_id, seq) in wanted:
+            frame = Frame.of_stored(device_id, seq, bytes(payload))
+            out.setdefault(device_id, []).append(frame)
     for frames in out.values():
         frames.sort(key=lambda f: f.seq)
     return out
