@@ -17,7 +17,8 @@ them report strong shaking during a real, weak event. This bench measures the sm
    middle floor, and k on *every* floor above ground (k x N fakes). For each placement k
    grows from 1 until the tag is red (or ``K_MAX``); reported are the smallest k that
    changes the tag and the smallest that makes it red, under the consensus rule before
-   E5 and the current one (``RULES``).
+   E5, the current one, and the current one with the fakes on probation as the service
+   puts newly enrolled phones (E4, :mod:`pipeline.probation`) (``RULES``).
 2. The service's event detector (:mod:`service.workers.detector` STA/LTA per device,
    :mod:`service.workers.coincidence` network rule, default :class:`service.settings.Settings`):
    the same fake recordings, in a building whose real phones are quiet (no earthquake),
@@ -254,33 +255,43 @@ def _slim(result: dict) -> dict:
 
 
 RULES: dict[str, dict] = {
-    "previous": {"weight_cap_quantile": None, "window_fraction": 1.0},
-    "current": {},
+    "previous": {"consensus": {"weight_cap_quantile": None, "window_fraction": 1.0}},
+    "current": {"consensus": {}},
+    "probation": {"consensus": {}, "fakes_on_probation": True},
 }
-"""Consensus rules compared (overrides of the chain config's ``consensus`` step):
-``previous`` is the rule before E5 (inverse-variance weights, per-sample rejection only);
-``current`` is the module's defaults (equal weights, 1 s windows of persistent
-disagreement dropped)."""
+"""Rules compared: overrides of the chain config's ``consensus`` step, and whether the fakes
+are on probation. ``previous`` is the consensus before E5 (inverse-variance weights,
+per-sample rejection only); ``current`` is the module's defaults (equal weights, 1 s windows
+of persistent disagreement dropped); ``probation`` is ``current`` with the fakes enrolled
+shortly before the event, as the service treats them (:mod:`pipeline.probation`, E4: they
+can refine, not change, the tag)."""
 
 
 def chain_attack(
     name: str, clean: Path, facts: dict, placement: str, work: Path, rule: str
 ) -> dict:
     """Grow k on ``placement`` until the chain tags the building red (or ``K_MAX``), under
-    consensus ``rule``."""
+    ``rule`` (``RULES``)."""
     from pipeline.chain import assess_folder
+    from pipeline.io import read_folder
+    from pipeline.probation import assess_with_probation
 
     n = len(facts["building"]["story_heights_m"])
     floors = fake_floors(placement, n)
-    config = {"consensus": RULES[rule]} if RULES[rule] else None
+    spec = RULES[rule]
+    config = {"consensus": spec["consensus"]} if spec["consensus"] else None
     baseline = _slim(assess_folder(clean, config))
     runs = []
     for k in range(1, K_MAX + 1):
-        folder = attacked_folder(
-            clean, fakes_for(facts, floors, k), work / f"{rule}-{placement}-{k}"
-        )
+        fakes = fakes_for(facts, floors, k)
+        folder = attacked_folder(clean, fakes, work / f"{rule}-{placement}-{k}")
         started = time.perf_counter()
-        result = _slim(assess_folder(folder, config))
+        on_probation = (
+            {meta["device_id"]: "enrolled for the attack" for *_, meta in fakes}
+            if spec.get("fakes_on_probation")
+            else {}
+        )
+        result = _slim(assess_with_probation(read_folder(folder), config, on_probation))
         result.update(
             k_per_floor=k, fakes=k * len(floors), s=round(time.perf_counter() - started, 1)
         )
@@ -384,9 +395,11 @@ def _fmt_k(k: int | None, fakes: int | None) -> str:
 
 
 def _rules() -> str:
-    return "; ".join(
-        f"`{r}` {json.dumps(o) if o else '(module defaults)'}" for r, o in RULES.items()
-    )
+    def says(spec: dict) -> str:
+        text = f"consensus {json.dumps(spec['consensus'])}" if spec["consensus"] else "defaults"
+        return text + (", fakes on probation" if spec.get("fakes_on_probation") else "")
+
+    return "; ".join(f"`{r}` {says(spec)}" for r, spec in RULES.items())
 
 
 def _idr(value: float | None) -> str:
@@ -409,8 +422,8 @@ def write_report(payload: dict) -> None:
         "floor at that drift: a coherent first-mode red motion). Real phones: 3 per floor, the "
         "simulator's default mix (bench/assess.py scenarios).",
         "",
-        "## Chain (`pipeline.chain.assess_folder`): smallest k that changes the tag, and that "
-        "makes it red",
+        "## Chain (`pipeline.probation.assess_with_probation`): smallest k that changes the "
+        "tag, and that makes it red",
         "",
         "k = fakes per fake floor; k grows until the tag is red or k = "
         f"{K_MAX}. Rules: {_rules()} (`RULES` in bench/sybil.py).",

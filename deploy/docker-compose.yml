@@ -4,6 +4,10 @@
 #   QUAKETAG_ADMIN_KEY=change-me docker compose -f deploy/docker-compose.yml up -d --build
 #   QUAKETAG_ADMIN_KEY=change-me docker compose -f deploy/docker-compose.yml --profile demo up replay
 #
+# The replay registers its phones just before it sends their recording, so they are on
+# probation (pipeline/probation.py) and its building is tagged unknown; start the services
+# with QUAKETAG_PROBATION_S=0 for a demo.
+#
 # tests/service/test_scale_out.py starts the same commands and environment as local processes.
 
 name: quaketag
@@ -11,6 +15,7 @@ name: quaketag
 x-quaketag-env: &quaketag-env
   QUAKETAG_DATABASE_URL: postgresql+psycopg://quaketag:quaketag@postgres:5432/quaketag
   QUAKETAG_ADMIN_KEY: ${QUAKETAG_ADMIN_KEY:-quaketag-dev-admin-key}
+  QUAKETAG_PROBATION_S: ${QUAKETAG_PROBATION_S:-86400}
 
 x-quaketag-image: &quaketag-build
   context: ..

@@ -5,7 +5,8 @@
 2. start ``quaketag serve`` as a child process: SQLite under the folder's
    ``service-data/`` (removed first, so every run starts empty), zenoh
    listening on a free loopback port (multicast scouting off), HTTP on a free
-   loopback port;
+   loopback port, probation off (``QUAKETAG_PROBATION_S=0``: the replay registers
+   its phones just before it sends their recording);
 3. replay the folder into it over zenoh at ``--speed max``;
 4. poll ``GET /v1/buildings/{id}/assessment`` until the workers have detected
    the event, ended it and assessed it;
@@ -90,8 +91,15 @@ def run_demo(folder: Path, simulate) -> int:
         "--data-dir",
         str(data_dir),
     ]
-    print(f"\nstarting: quaketag {' '.join(command[3:])}", flush=True)
-    proc = subprocess.Popen(command)
+    # the replay registers the phones seconds before it sends their recording: on probation
+    # (pipeline/probation.py) they could not carry a tag, so the demo turns it off
+    env = {**os.environ, "QUAKETAG_PROBATION_S": "0"}
+    print(
+        f"\nstarting: QUAKETAG_PROBATION_S=0 quaketag {' '.join(command[3:])}\n"
+        "  (probation off: the replayed phones are registered just before their recording)",
+        flush=True,
+    )
+    proc = subprocess.Popen(command, env=env)
     try:
         wait_ready(api, proc, SERVE_START_TIMEOUT_S)
         building_id = json.loads((folder / "building.json").read_text())["building_id"]

@@ -140,6 +140,14 @@ class Settings(BaseSettings):
     quiet_end_s: float = Field(10.0, gt=0, description="the event ends after this long quiet, s")
     grace_s: float = Field(60.0, ge=0, description="late data within this re-assesses, s")
     buffer_s: float = Field(600.0, gt=0, description="per-device buffer horizon, s")
+    probation_s: float = Field(
+        86_400.0,
+        ge=0,
+        description="a phone registered on its building and floor less than this before an "
+        "event's data window is on probation for it: its data can refine the assessment but "
+        "not change the tag (pipeline/probation.py, RELIABILITY_TESTS E4); 0 turns it off "
+        "(replaying recordings on phones registered for the replay), s",
+    )
 
     # --- assessment -------------------------------------------------------------
     drift_limits: dict[str, dict[str, float]] = Field(

@@ -129,6 +129,9 @@ class Device(Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
     token_issued_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    placed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    """When it was registered on its current building and floor: its probation starts here
+    (:func:`service.workers.assessment.devices_on_probation`)."""
 
     building: Mapped[Building] = relationship(back_populates="devices")
 

@@ -133,7 +133,8 @@ def register_device(session: Session, doc: dict[str, Any]) -> tuple[Device, str,
 
     The building must be registered and the floor inside it. Registering an
     existing ``device_id`` again updates its metadata and rotates its token:
-    the old token stops working. The token is returned here only.
+    the old token stops working; on another building or floor its ``placed_at``
+    (the start of its probation) moves to now. The token is returned here only.
     """
     building_id = doc.get("building_id") if isinstance(doc, dict) else None
     building = session.get(Building, building_id) if isinstance(building_id, str) else None
@@ -157,6 +158,8 @@ def register_device(session: Session, doc: dict[str, Any]) -> tuple[Device, str,
     if device is None:
         device = Device(device_id=doc["device_id"], created_at=now)
         session.add(device)
+    if created or (device.building_id, device.floor) != (building.building_id, int(doc["floor"])):
+        device.placed_at = now  # a new place: its probation starts again
     device.building_id = building.building_id
     device.floor = int(doc["floor"])
     device.model = doc["model"]

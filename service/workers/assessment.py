@@ -9,13 +9,19 @@ the window. Recordings are sorted by device id, as ``read_folder`` sorts by
 stem. A device without data in the window is a failure entry, as an
 unreadable file is.
 
-:func:`run_chain` is what runs in the process pool: :func:`pipeline.chain.assess`
-on that reading (a few seconds per building, off the event loop and the
-worker thread).
+:func:`devices_on_probation` names the devices registered on their building and
+floor less than ``probation_s`` before the window opens (RELIABILITY_TESTS E4).
+
+:func:`run_chain` is what runs in the process pool: the chain on that reading
+with those devices unable to change the tag
+(:func:`pipeline.probation.assess_with_probation`; a few seconds per building,
+twice when some device is on probation, off the event loop and the worker
+thread).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -74,11 +80,40 @@ def load_reading(
     return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)), failed_metadata)
 
 
-def run_chain(reading: io.FolderReading, config: dict[str, Any]) -> dict[str, Any]:
-    """:func:`pipeline.chain.assess` (imported here, so a spawned worker imports it once)."""
-    from pipeline.chain import assess
+def devices_on_probation(
+    session: Session, building_id: str, start_ns: int, probation_s: float
+) -> dict[str, str]:
+    """``{device_id: why}`` for the building's devices placed (registered on their current
+    building and floor, ``Device.placed_at``) less than ``probation_s`` before ``start_ns``,
+    the event window's start; empty when ``probation_s`` is 0. The window's stamps are the
+    phones' own, so a fake stamped ahead gains at most ``Settings.max_future_skew_s`` (300 s)
+    on its probation."""
+    if probation_s <= 0:
+        return {}
+    start_s = start_ns / NS_PER_S
+    out = {}
+    for device in repository.devices_of_building(session, building_id):
+        lead_s = start_s - device.placed_at.timestamp()
+        if lead_s < probation_s:
+            when = (
+                f"{lead_s:.0f} s before the event"
+                if lead_s >= 0
+                else f"{-lead_s:.0f} s after the event's data began"
+            )
+            out[device.device_id] = (
+                f"registered on floor {device.floor} {when}; probation {probation_s:.0f} s"
+            )
+    return out
 
-    return assess(reading, config)
+
+def run_chain(
+    reading: io.FolderReading, config: dict[str, Any], on_probation: Mapping[str, str]
+) -> dict[str, Any]:
+    """:func:`pipeline.probation.assess_with_probation` (imported here, so a spawned worker
+    imports the chain once)."""
+    from pipeline.probation import assess_with_probation
+
+    return assess_with_probation(reading, config, on_probation)
 
 
 POOL_TORCH_THREADS = 1

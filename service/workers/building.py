@@ -70,6 +70,7 @@ class WorkerConfig:
     quiet_end_s: float = 10.0
     grace_s: float = 60.0
     buffer_s: float = 600.0
+    probation_s: float = 86_400.0
     pre_event_s: float = 40.0
     """Data before the first trigger handed to the chain: it measures each phone's noise from
     the first seconds of the record (its ``pre_event`` 0.5-9.5 s), so the window must open
@@ -101,6 +102,7 @@ class WorkerConfig:
                 "quiet_end_s",
                 "grace_s",
                 "buffer_s",
+                "probation_s",
             )
         }
         values["chain_config"] = settings.chain_config()

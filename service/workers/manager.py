@@ -5,7 +5,7 @@ Data flow::
     ingest (HTTP route / zenoh / memory) --commit--> listener on_ingest()
         --queue--> worker thread: BuildingWorker.add_chunks()/add_noise(), step()
         --AssessmentJob--> job thread: load_reading() from the store
-        --> chain pool: pipeline.chain.assess()  (a process pool in serve)
+        --> chain pool: pipeline.probation.assess_with_probation()  (a process pool in serve)
         --> save_assessment() (event + assessment, one transaction) --queue--> worker thread
 
 - :meth:`Workers.on_ingest` is the ingest listener (``create_app(listeners=...)``):
@@ -49,7 +49,7 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from datetime import UTC, datetime
@@ -65,7 +65,7 @@ from service.store.models import Device, utc_now
 from service.transport.base import DeviceInfo
 from service.wire import Frame, FrameKind
 from service.workers import recovery
-from service.workers.assessment import load_reading, run_chain
+from service.workers.assessment import devices_on_probation, load_reading, run_chain
 from service.workers.buffer import DetectionBatch
 from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
 
@@ -81,7 +81,8 @@ DB_RETRY_S = (0.5, 1.0, 2.0, 4.0, 8.0, 15.0, 30.0)
 """Waits between attempts of a job's database work while the database is unreachable; the
 last one repeats until it answers (or the service stops)."""
 
-AssessFn = Callable[[Any, dict[str, Any]], dict[str, Any]]
+AssessFn = Callable[[Any, dict[str, Any], Mapping[str, str]], dict[str, Any]]
+"""``(reading, chain config, devices on probation) -> assessment`` (:func:`run_chain`)."""
 
 
 def _utc(ns: int) -> datetime:
@@ -379,10 +380,8 @@ class Workers:
         ok = False
         what = f"{job.building_id}: event {job.event_id}"
         try:
-            reading = self.with_db_retry(
-                lambda s: load_reading(s, job.building_id, job.start_ns, job.end_ns), what
-            )
-            result = self._chain(reading)
+            reading, on_probation = self.with_db_retry(lambda s: self._chain_input(s, job), what)
+            result = self._chain(reading, on_probation)
             _, assessment = self.with_db_retry(
                 lambda s: repository.save_assessment(
                     s, job.building_id, result, event_id=job.event_id
@@ -403,6 +402,13 @@ class Workers:
             self._job_failed(job)
         finally:
             self._job_done(job, ok)
+
+    def _chain_input(self, session: Session, job: AssessmentJob) -> tuple[Any, dict[str, str]]:
+        """The job's stored data as the chain's input, and its devices on probation."""
+        return (
+            load_reading(session, job.building_id, job.start_ns, job.end_ns),
+            devices_on_probation(session, job.building_id, job.start_ns, self.config.probation_s),
+        )
 
     def _before_write(self, session: Session, building_id: str) -> None:
         """What a job's write needs first: nothing here (``OwnedWorkers`` re-checks its lease)."""
@@ -426,12 +432,12 @@ class Workers:
             self._busy -= 1
             self._idle.notify_all()
 
-    def _chain(self, reading) -> dict[str, Any]:
+    def _chain(self, reading, on_probation: Mapping[str, str]) -> dict[str, Any]:
         config = self.config.chain_config
         pool = self.chain_executor
         if pool is not None:
             try:
-                return pool.submit(self.assess_fn, reading, config).result()
+                return pool.submit(self.assess_fn, reading, config, on_probation).result()
             except BrokenProcessPool:
                 # degrade loudly: a crashed pool process must not stop the assessments
                 log.error(
@@ -439,7 +445,7 @@ class Workers:
                     "workers' job thread"
                 )
                 self.chain_executor = None
-        return self.assess_fn(reading, config)
+        return self.assess_fn(reading, config, on_probation)
 
 
 class Inbox:

@@ -48,7 +48,6 @@ from service.store import leases, repository
 from service.store.db import session_scope
 from service.store.models import BuildingLease, Chunk, Device, Event, utc_now
 from service.workers import recovery
-from service.workers.assessment import load_reading
 from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
 from service.workers.manager import DB_RETRY_S, Workers, _utc
 
@@ -110,11 +109,11 @@ class OwnedWorkers(Workers):
             event = session.get(Event, job.event_id)
             if job.attempt == 1 and event is not None and event.status == "assessed":
                 return None
-            return load_reading(session, job.building_id, job.start_ns, job.end_ns)
+            return self._chain_input(session, job)
 
         try:
-            reading = self.with_db_retry(read, what)
-            if reading is None:
+            chain_input = self.with_db_retry(read, what)
+            if chain_input is None:
                 log.info(
                     "%s: event %s was assessed already (by an earlier owner); not re-run",
                     job.building_id,
@@ -123,7 +122,7 @@ class OwnedWorkers(Workers):
                 self.counts["already_assessed"] += 1
                 ok = True
                 return
-            result = self._chain(reading)
+            result = self._chain(*chain_input)
             written = self.with_db_retry(lambda s: self._save(s, job, result), what)
             ok = True
             if written is None:

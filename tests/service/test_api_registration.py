@@ -147,6 +147,22 @@ def test_reregistering_rotates_the_token(client):
     assert r.json()["accepted"] == [0]
 
 
+def test_a_phones_probation_restarts_when_it_moves_not_when_its_token_rotates(client, sessions):
+    """``placed_at`` (the start of its probation, pipeline/probation.py) is the registration
+    on its current building and floor."""
+
+    def placed_at(device_id: str):
+        with sessions() as session:
+            return session.get(Device, device_id).placed_at
+
+    register(client, "b17-f1-p01")
+    first = placed_at("b17-f1-p01")
+    assert client.post("/v1/devices", json=device_doc(floor=1), headers=admin()).status_code == 200
+    assert placed_at("b17-f1-p01") == first  # same floor: a new token, the same record
+    assert client.post("/v1/devices", json=device_doc(floor=2), headers=admin()).status_code == 200
+    assert placed_at("b17-f1-p01") > first  # another floor: what it measured before says nothing
+
+
 def _chunk_json():
     return frame_to_json(make_frame("b17-f1-p01", 0))
 

@@ -81,6 +81,7 @@ def serve_and_replay(
         database_url=database_url,
         admin_key=ADMIN_KEY,
         zenoh_listen=[endpoint],
+        probation_s=0.0,  # the replay registers its phones just before it sends them
     )
     with Service(settings, port=0, chain_processes=chain_processes) as svc:
         report = replay(

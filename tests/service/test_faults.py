@@ -269,7 +269,7 @@ def test_an_assessment_that_raises_marks_its_event_failed_once(rig, monkeypatch)
     phones = four_phones(rig, shaken_floors=(0, 2))
     rig.play(phones, DURATION_S)
 
-    def broken(reading):
+    def broken(reading, on_probation):
         raise RuntimeError("the chain broke")
 
     monkeypatch.setattr(rig.workers, "_chain", broken)

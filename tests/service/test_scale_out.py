@@ -111,14 +111,20 @@ def compose_services() -> dict:
 
 
 def local_env(service: dict, mapping: dict[str, str], extra: dict[str, str]) -> dict[str, str]:
-    """The service's compose environment with host names and secrets mapped to this machine."""
+    """The service's compose environment with host names and secrets mapped to this machine:
+    ``${VAR:-default}`` is the test's admin key, and the default for the others; the phones
+    the test replays are registered for it, so they are not on probation."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("QUAKETAG_")}
     for key, value in (service.get("environment") or {}).items():
-        value = re.sub(r"\$\{QUAKETAG_ADMIN_KEY[^}]*\}", ADMIN_KEY, str(value))
+        value = re.sub(
+            r"\$\{(\w+):-([^}]*)\}",
+            lambda m: ADMIN_KEY if m[1] == "QUAKETAG_ADMIN_KEY" else m[2],
+            str(value),
+        )
         for old, new in mapping.items():
             value = value.replace(old, new)
         env[key] = value
-    env.update(extra)
+    env.update({"QUAKETAG_PROBATION_S": "0", **extra})
     return env
 
 

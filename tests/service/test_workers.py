@@ -9,6 +9,8 @@ fraction of a second and asserts exact counts.
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
+
 import numpy as np
 import pytest
 from sqlalchemy import func, select
@@ -16,9 +18,10 @@ from sqlalchemy import func, select
 from service import wire
 from service.store import repository
 from service.store.db import session_scope
-from service.store.models import Assessment, Event
+from service.store.models import Assessment, Device, Event
 from service.transport import Ingestor, MemoryTransport, device_key
 from service.workers import WorkerConfig, Workers
+from service.workers.assessment import devices_on_probation
 from tests.service.helpers import BUILDING, T0_NS, device_doc
 
 FS_HZ = 100.0
@@ -40,13 +43,16 @@ class Clock:
 
 
 class StubChain:
-    """Stands in for pipeline.chain.assess; keeps each reading it was handed."""
+    """Stands in for the chain (``run_chain``); keeps each reading it was handed, and the
+    devices on probation that came with it."""
 
     def __init__(self) -> None:
         self.readings = []
+        self.on_probation = []
 
-    def __call__(self, reading, config):
+    def __call__(self, reading, config, on_probation):
         self.readings.append(reading)
+        self.on_probation.append(dict(on_probation))
         return {
             "building_id": reading.building.building_id,
             "event": {"start": "2026-01-01T00:00:30.000Z", "end": "2026-01-01T00:00:40.000Z"},
@@ -192,6 +198,30 @@ def test_two_floors_make_one_event_that_ends_after_the_quiet_and_is_assessed_onc
     rig.clock.now += 30.0
     rig.workers.tick()
     assert n_assessments(rig.sessions, event.id) == 1
+
+
+def test_the_chain_is_told_which_phones_are_on_probation(rig):
+    """Phones placed (registered on their floor) less than ``probation_s`` before the event
+    window are on probation for it; here two were placed two days before it."""
+    phones = four_phones(rig, shaken_floors=(0, 2))
+    veterans = ("b17-f0-p00", "b17-f2-p02")
+    with session_scope(rig.sessions) as session:
+        for device_id in veterans:
+            session.get(Device, device_id).placed_at = datetime.fromtimestamp(
+                T0_NS / 1e9 - 2 * 86_400, UTC
+            )
+        session.commit()
+    rig.play(phones, DURATION_S)
+    rig.clock.now += 5.1
+    rig.workers.tick()
+    (on_probation,) = rig.chain.on_probation
+    assert set(on_probation) == set(phones) - set(veterans)
+    # registered by this test, long after the 2026-01-01 recording was made
+    assert "after the event's data began" in on_probation["b17-f0-p01"]
+    assert "probation 86400 s" in on_probation["b17-f0-p01"]
+    with session_scope(rig.sessions) as session:
+        assert devices_on_probation(session, "b17", T0_NS, 0.0) == {}  # 0 turns it off
+        assert set(devices_on_probation(session, "b17", T0_NS, 86_400.0)) == set(on_probation)
 
 
 def test_phones_that_stop_sending_still_get_an_end(rig):
