@@ -433,6 +433,11 @@ class Workers:
             self._idle.notify_all()
 
     def _chain(self, reading, on_probation: Mapping[str, str]) -> dict[str, Any]:
+        result = self._run_chain(reading, on_probation)
+        self._alert_probation(reading.building.building_id, result)
+        return result
+
+    def _run_chain(self, reading, on_probation: Mapping[str, str]) -> dict[str, Any]:
         config = self.config.chain_config
         pool = self.chain_executor
         if pool is not None:
@@ -446,6 +451,31 @@ class Workers:
                 )
                 self.chain_executor = None
         return self.assess_fn(reading, config, on_probation)
+
+    def _alert_probation(self, building_id: str, result: dict[str, Any]) -> None:
+        """Warn (and count ``probation_overruled``) when phones on probation would have
+        changed the tag: an enrollment attack (RELIABILITY_TESTS E4/E5), or new phones that
+        do not measure their floor; either way someone should look at them."""
+        probation = (result.get("provenance") or {}).get("probation")
+        if not probation:
+            return
+        new_tag = probation["tag_with_every_phone"]
+        old_tag = probation["tag_of_established_phones"]
+        if new_tag == old_tag:
+            return
+        self.counts["probation_overruled"] += 1
+        devices = [d["device_id"] for d in probation["devices"]]
+        log.warning(
+            "%s: %d phone(s) on probation (%s%s) would change the tag from %s to %s; posted %s. "
+            "An enrollment attack, or new phones that do not measure their floor: check them",
+            building_id,
+            len(devices),
+            ", ".join(devices[:5]),
+            ", ..." if len(devices) > 5 else "",
+            old_tag,
+            new_tag,
+            result["tag"],
+        )
 
 
 class Inbox:

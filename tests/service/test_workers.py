@@ -49,6 +49,8 @@ class StubChain:
     def __init__(self) -> None:
         self.readings = []
         self.on_probation = []
+        self.provenance = {}
+        """Added to each result's provenance."""
 
     def __call__(self, reading, config, on_probation):
         self.readings.append(reading)
@@ -63,7 +65,7 @@ class StubChain:
                 for k in range(1, N_STORIES + 1)
             ],
             "floors": [],
-            "provenance": {"stub": True, "phones": len(reading.recordings)},
+            "provenance": {"stub": True, "phones": len(reading.recordings), **self.provenance},
         }
 
 
@@ -222,6 +224,27 @@ def test_the_chain_is_told_which_phones_are_on_probation(rig):
     with session_scope(rig.sessions) as session:
         assert devices_on_probation(session, "b17", T0_NS, 0.0) == {}  # 0 turns it off
         assert set(devices_on_probation(session, "b17", T0_NS, 86_400.0)) == set(on_probation)
+
+
+def test_phones_on_probation_that_would_change_the_tag_raise_an_alert(rig, caplog):
+    phones = four_phones(rig, shaken_floors=(0, 2))
+    rig.chain.provenance = {
+        "probation": {
+            "devices": [{"device_id": "b17-f2-p02", "reason": "new"}],
+            "tag_with_every_phone": "red",
+            "tag_of_established_phones": "green",
+            "rule": "the established phones decide",
+        }
+    }
+    rig.play(phones, DURATION_S)
+    rig.clock.now += 5.1
+    with caplog.at_level("WARNING", logger="service.workers.manager"):
+        rig.workers.tick()
+    assert events(rig.sessions)[0].status == "assessed"
+    assert rig.workers.counts["probation_overruled"] == 1
+    (alert,) = [r.getMessage() for r in caplog.records if "on probation" in r.getMessage()]
+    assert "b17: 1 phone(s) on probation (b17-f2-p02)" in alert
+    assert "from green to red; posted green" in alert
 
 
 def test_phones_that_stop_sending_still_get_an_end(rig):
