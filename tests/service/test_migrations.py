@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
+
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect
+from sqlalchemy import bindparam, inspect, text
+from sqlalchemy.orm import Session
 
 from service import migrations
 from service.api.app import create_app
 from service.settings import Settings
 from service.store.db import make_engine
-from service.store.models import Base
+from service.store.models import Base, Device, UTCDateTime
 from tests.service.helpers import TestClient
 
 TABLES = {"buildings", "devices", "noise_profiles", "chunks", "events", "assessments"}
@@ -65,3 +68,40 @@ def test_readyz_when_the_database_is_unreachable(tmp_path):
         assert r.status_code == 503
         assert r.json()["code"] == "database_unreachable"
         assert client.get("/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_0003_gives_existing_phones_their_registration_as_placed_at(backend, fresh_database_url):
+    """Phones registered before revision 0003 start their probation at their registration."""
+    url = fresh_database_url(backend)
+    migrations.upgrade(url, "0002")
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO buildings (building_id, n_stories, structure_type, doc, "
+                    "created_at) VALUES ('b1', 2, 'steel-moment-frame', '{}', :t)"
+                ).bindparams(bindparam("t", type_=UTCDateTime())),
+                {"t": datetime(2026, 1, 1, tzinfo=UTC)},
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO devices (device_id, building_id, floor, model, "
+                    "nominal_rate_hz, doc, token_hash, created_at, token_issued_at) "
+                    "VALUES ('p1', 'b1', 1, 'm', 200.0, '{}', :h, :t, :t)"
+                ).bindparams(bindparam("t", type_=UTCDateTime())),
+                {"h": "0" * 64, "t": datetime(2026, 3, 4, 5, 6, 7, tzinfo=UTC)},
+            )
+        migrations.upgrade(url)
+        with Session(engine) as session:
+            device = session.get(Device, "p1")
+            assert (
+                device.placed_at == device.created_at == datetime(2026, 3, 4, 5, 6, 7, tzinfo=UTC)
+            )
+        migrations.downgrade(engine, "0002")
+        with engine.connect() as conn:
+            assert "placed_at" not in {c["name"] for c in inspect(conn).get_columns("devices")}
+            assert conn.execute(text("SELECT count(*) FROM devices")).scalar() == 1
+    finally:
+        engine.dispose()
