@@ -84,8 +84,9 @@ def integrity(path: Path) -> str:
 class PageCap:
     """``PRAGMA max_page_count`` set on every checkout of ``engine``'s pool (test code).
 
-    :meth:`fill` caps the file a few pages above its size, :meth:`free` restores
-    SQLite's default; the pool's next checkout applies either.
+    :meth:`fill` leaves the file a few pages of room (its free pages count: a migration
+    that rebuilds a table leaves some), :meth:`free` restores SQLite's default; the pool's
+    next checkout applies either.
     """
 
     def __init__(self, engine) -> None:
@@ -102,7 +103,9 @@ class PageCap:
     def fill(self, spare_pages: int) -> None:
         with self.engine.connect() as conn:
             pages = conn.exec_driver_sql("PRAGMA page_count").scalar_one()
-        self.max_pages = pages + spare_pages
+            free = conn.exec_driver_sql("PRAGMA freelist_count").scalar_one()
+        assert free <= spare_pages, f"{free} free pages already give more room than asked"
+        self.max_pages = pages + spare_pages - free
 
     def free(self) -> None:
         self.max_pages = self.default
