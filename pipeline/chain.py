@@ -47,10 +47,11 @@ from scipy.ndimage import binary_dilation
 
 from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, shear, slip, sync
 from pipeline.denoise import denoise_modwpt
+from pipeline.height_filter import MIN_FLOORS, HeightFilter, fit_height_filter
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 5
+CONFIG_VERSION = 6
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
@@ -64,7 +65,8 @@ of the shaking is rejected while two floor mates agree (``drift.max_outvoted_fra
 floor is contested only by two or more outvoted phones, a building with unknown stories is
 red when a known story's band reaches red, the softer corner widens a band only where
 its rise beats the phones' noise (``_widen_for_corner``), and the point estimate is less
-the lift that noise gives a peak (``drift.noise_bias_correction``)."""
+the lift that noise gives a peak (``drift.noise_bias_correction``). 6: step 6a, the filter
+over height (``drift.height_filter``, :mod:`pipeline.height_filter`), off by default."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -105,6 +107,9 @@ DEFAULT_CONFIG: dict = {
         "model_error_fraction": 0.10,
         # the point estimate less the lift the phones' noise gives a peak (_noise_peak_bias)
         "noise_bias_correction": True,
+        # step 6a, off: the filter over height (pipeline/height_filter.py) lowered the 10-story
+        # greens' errors but not the bench's (bench/results/assess.md, README)
+        "height_filter": False,
         # step 5b: the band under the high-pass from the story shear (pipeline/shear.py)
         "restore_low_band": True,
         "flow_fraction": shear.FLOW_FRACTION,
@@ -264,8 +269,9 @@ def assess(
         corner = None
         if measured.any():
             corner = _highpass_corner(floor_acc[:, measured], window, fs, cfg)
+        height = _height_filter(floor_acc, measured, window, fs, corner, cfg)
         filled, restored = _floor_displacements(
-            floor_acc, measured, window, fs, corner, heights, cfg, floor_info
+            floor_acc, measured, window, fs, corner, heights, cfg, floor_info, height=height
         )
     with clock("drift"):
         idr = drift.story_drift_ratios(filled.disp_m, heights)
@@ -283,11 +289,24 @@ def assess(
             cfg,
             corner,
             like=restored,
+            height=height,
         )
         band = _widen_for_corner(
-            band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=restored
+            band,
+            peak,
+            floor_acc,
+            measured,
+            window,
+            fs,
+            heights,
+            corner,
+            cfg,
+            like=restored,
+            height=height,
         )
-        peak = peak - _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg)
+        peak = peak - _noise_peak_bias(
+            idr, floor_acc, measured, window, fs, heights, corner, cfg, height
+        )
         band = _with_model_error(band, peak, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
         contested = _contested_floors(phones, cfg)
@@ -326,6 +345,7 @@ def assess(
                 "duration_s": round(window.duration_s, 3),
             },
             "highpass_corner_hz": None if corner is None else round(corner, 4),
+            "height_filter": None if height is None else height.provenance(),
             "low_band_restored": _restoration_provenance(restored),
             "phones": [_phone_provenance(p) for p in phones],
             "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
@@ -727,11 +747,13 @@ def _unbridged_in_window(report: bridge.BridgeReport, window) -> float:
 
 
 def _floor_displacements(
-    floor_acc, ok, window, fs, corner, heights, cfg, floor_info=None, like=None
+    floor_acc, ok, window, fs, corner, heights, cfg, floor_info=None, like=None, height=None
 ):
     """Steps 5-6 on the floors in ``ok``: every floor's displacement over the window.
 
-    The high-passed ZUPT integration (step 5), the band under the high-pass restored
+    The high-passed ZUPT integration (step 5), smoothed over height by ``height`` (a
+    :class:`~pipeline.height_filter.HeightFilter` of the floors in ``ok``, step 6a,
+    :func:`_height_filter`) when given, the band under the high-pass restored
     from the story shear where ``drift.restore_low_band`` is on (step 5b,
     :mod:`pipeline.shear`; each story's restored drift is carried up to the floors
     above it), and floors without data filled over height (step 6, seed §5.2.4).
@@ -747,6 +769,8 @@ def _floor_displacements(
     if cols.size:
         result = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner)
         disp[:, cols], vel[:, cols] = result.disp_m, result.vel_m_s
+        if height is not None and height.floors == tuple(cols):
+            disp[:, cols], vel[:, cols] = height.apply(result.disp_m), height.apply(result.vel_m_s)
         if floor_info is not None:
             for c, v in zip(cols, np.atleast_1d(result.terminal_velocity_m_s), strict=True):
                 floor_info[c]["zupt_terminal_velocity_m_s"] = round(float(v), 5)
@@ -824,7 +848,19 @@ def _highpass_corner(floor_acc, window, fs, cfg) -> float | None:
 
 
 def _bootstrap_band(
-    live, acc, usable, floors, noise_var, measured, window, fs, heights, cfg, corner, like=None
+    live,
+    acc,
+    usable,
+    floors,
+    noise_var,
+    measured,
+    window,
+    fs,
+    heights,
+    cfg,
+    corner,
+    like=None,
+    height=None,
 ):
     """Per-story (low, high) of the peak drift over phone resamples and clock jitter.
 
@@ -835,7 +871,8 @@ def _bootstrap_band(
     mean (seed Eq. 5-7; the Kalman filter's weighting without its smoothing,
     cheap enough to repeat), bridges (without the neighbours' shape), drops a
     floor the draw left short of the estimate's coverage rule (:func:`_covered`),
-    and integrates as the estimate does. The band is the replicate quantiles
+    and integrates as the estimate does (with its height filter; a draw that lost a
+    floor is integrated unfiltered, the wider way). The band is the replicate quantiles
     re-centred on the replicates' median, so the fusion difference does not
     shift it.
     """
@@ -887,7 +924,9 @@ def _bootstrap_band(
                 ok[f] = False
         if ok.sum() < 2:
             continue
-        filled, _ = _floor_displacements(floor_acc, ok, window, fs, corner, heights, cfg, like=like)
+        filled, _ = _floor_displacements(
+            floor_acc, ok, window, fs, corner, heights, cfg, like=like, height=height
+        )
         peaks[b] = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
     level = params["band_level"]
     lo_q, hi_q = (1 - level) / 2, 1 - (1 - level) / 2
@@ -899,7 +938,9 @@ def _bootstrap_band(
     return low, high
 
 
-def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=None):
+def _widen_for_corner(
+    band, peak, floor_acc, measured, window, fs, heights, corner, cfg, like=None, height=None
+):
     """Add the high-pass's own uncertainty to the band (offsets from the estimate).
 
     The corner trades noise against low-frequency drift (a yielded story's
@@ -916,10 +957,12 @@ def _widen_for_corner(band, peak, floor_acc, measured, window, fs, heights, corn
         cfg["integrate"]["band_corner_fraction"] * corner, integrate.CORNER_BOUNDS_HZ[0]
     )
     filled, _ = _floor_displacements(
-        floor_acc, measured, window, fs, softer_corner, heights, cfg, like=like
+        floor_acc, measured, window, fs, softer_corner, heights, cfg, like=like, height=height
     )
     softer = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights)) - peak
-    noise = _noise_only_rise(floor_acc, measured, window, fs, heights, corner, softer_corner, cfg)
+    noise = _noise_only_rise(
+        floor_acc, measured, window, fs, heights, corner, softer_corner, cfg, height
+    )
     softer = np.where(softer > noise, softer, 0.0)
     low, high = band
     with np.errstate(invalid="ignore"):
@@ -933,15 +976,14 @@ NOISE_DRAWS_FS_HZ = 20.0
 hertz, so the draws are made at this rate, not the grid's (ten times cheaper at 200 Hz)."""
 
 
-def _noise_drift_draws(floor_acc, measured, window, fs, heights, corners, cfg) -> np.ndarray:
-    """(draws, corners, samples, stories): drift ratios of the phones' noise alone.
+def _noise_disp_draws(floor_acc, measured, window, fs, corners, cfg) -> np.ndarray:
+    """(draws, corners, samples, measured floors): displacements of the phones' noise alone.
 
     Each of ``NOISE_DRAWS`` draws gives every measured floor white noise of the
     density its fused record has in the pre-event stillness (the corner's own noise
     model, :func:`_highpass_corner`), over the window's length at
     ``NOISE_DRAWS_FS_HZ``, and integrates it with each of ``corners`` as the estimate
-    is integrated, floors without data filled over height. Seeded by
-    ``drift.band_seed``.
+    is integrated. Seeded by ``drift.band_seed``.
     """
     cols = np.flatnonzero(measured)
     pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
@@ -951,28 +993,64 @@ def _noise_drift_draws(floor_acc, measured, window, fs, heights, corners, cfg) -
     rng = np.random.default_rng(cfg["drift"]["band_seed"])
     n = max(2, round(window.duration_s * rate))
     whole = integrate.ShakingWindow(0, n, rate)
-    out = np.empty((NOISE_DRAWS, len(corners), n, heights.size))
-    disp = np.full((n, measured.size), np.nan)
+    out = np.empty((NOISE_DRAWS, len(corners), n, cols.size))
     for b in range(NOISE_DRAWS):
         noise = rng.standard_normal((n, cols.size)) * sigma
         for c, f_c in enumerate(corners):
-            disp[:, cols] = integrate.integrate_zupt(noise, rate, whole, highpass_hz=f_c).disp_m
-            filled = drift.fill_missing_floors(disp, measured, heights)
+            out[b, c] = integrate.integrate_zupt(noise, rate, whole, highpass_hz=f_c).disp_m
+    return out
+
+
+def _noise_drift_draws(
+    floor_acc, measured, window, fs, heights, corners, cfg, height=None
+) -> np.ndarray:
+    """(draws, corners, samples, stories): drift ratios of the phones' noise alone.
+
+    :func:`_noise_disp_draws` through the estimate's height filter (``height``, when
+    given), floors without data filled over height.
+    """
+    draws = _noise_disp_draws(floor_acc, measured, window, fs, corners, cfg)
+    if height is not None:
+        draws = height.apply(draws)
+    disp = np.full((*draws.shape[:3], measured.size), np.nan)
+    disp[..., np.flatnonzero(measured)] = draws
+    out = np.empty((*draws.shape[:3], heights.size))
+    for b in range(draws.shape[0]):
+        for c in range(draws.shape[1]):
+            filled = drift.fill_missing_floors(disp[b, c], measured, heights)
             out[b, c] = drift.story_drift_ratios(filled.disp_m, heights)
     return out
 
 
-def _noise_only_rise(floor_acc, measured, window, fs, heights, corner, softer_corner, cfg):
+def _height_filter(floor_acc, measured, window, fs, corner, cfg) -> HeightFilter | None:
+    """Step 6a: the :class:`~pipeline.height_filter.HeightFilter` of the measured floors.
+
+    Fitted on their integrated displacements (step 5, without 5b) against noise
+    draws at the same corner (:func:`_noise_disp_draws`); None where
+    ``drift.height_filter`` is off, there is no corner, or fewer than
+    ``height_filter.MIN_FLOORS`` floors are measured (the filter would be the identity).
+    """
+    cols = np.flatnonzero(measured)
+    if corner is None or not cfg["drift"]["height_filter"] or cols.size < MIN_FLOORS:
+        return None
+    disp = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner).disp_m
+    noise = _noise_disp_draws(floor_acc, measured, window, fs, (corner,), cfg)[:, 0]
+    return fit_height_filter(disp, noise, floors=tuple(int(c) for c in cols))
+
+
+def _noise_only_rise(
+    floor_acc, measured, window, fs, heights, corner, softer_corner, cfg, height=None
+):
     """Per story, the ``NOISE_RISE_QUANTILE`` over noise draws (:func:`_noise_drift_draws`)
     of how much the softer corner raises the peak drift ratio of noise alone."""
     draws = _noise_drift_draws(
-        floor_acc, measured, window, fs, heights, (corner, softer_corner), cfg
+        floor_acc, measured, window, fs, heights, (corner, softer_corner), cfg, height
     )
     peaks = np.max(np.abs(draws), axis=2)
     return np.quantile(peaks[:, 1] - peaks[:, 0], NOISE_RISE_QUANTILE, axis=0)
 
 
-def _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg):
+def _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg, height=None):
     """Per story, how far the phones' noise lifts the peak drift ratio (>= 0).
 
     A peak of |signal + noise| sits above the signal's peak on average: in a tall
@@ -985,7 +1063,8 @@ def _noise_peak_bias(idr, floor_acc, measured, window, fs, heights, corner, cfg)
     """
     if corner is None or not cfg["drift"]["noise_bias_correction"] or measured.sum() < 2:
         return np.zeros(heights.size)
-    draws = _noise_drift_draws(floor_acc, measured, window, fs, heights, (corner,), cfg)[:, 0]
+    draws = _noise_drift_draws(floor_acc, measured, window, fs, heights, (corner,), cfg, height)
+    draws = draws[:, 0]
     at = np.minimum(np.rint(np.arange(draws.shape[1]) * fs / NOISE_DRAWS_FS_HZ), len(idr) - 1)
     estimate = idr[at.astype(int)]
     lifted = np.max(np.abs(estimate[None] + draws), axis=1).mean(axis=0)
