@@ -32,6 +32,7 @@ Run: ``.venv/bin/python -m bench.assess [--quick] [--regenerate] [--ground-motio
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import math
@@ -328,18 +329,20 @@ def _slim(result: dict) -> dict:
     }
 
 
-def assess_one(job: tuple[str, list[str]]) -> dict:
-    """Worker: quaketag's chain (once per slip method, the first is the headline) and the
-    baseline on one folder, with wall times."""
+def assess_one(job: tuple[str, list[str], dict]) -> dict:
+    """Worker: quaketag's chain (once per slip method, the first is the headline; ``config``
+    overrides merged into each) and the baseline on one folder, with wall times."""
     from pipeline.chain import assess_folder
 
-    folder, slip_methods = job
+    folder, slip_methods, config = job
     out: dict = {"folder": folder}
     for k, method in enumerate(slip_methods):
         key = "quaketag" if k == 0 else f"quaketag:{method}"
+        overrides = copy.deepcopy(config)
+        overrides.setdefault("slip", {})["method"] = method
         started = time.perf_counter()
         try:
-            out[key] = _slim(assess_folder(folder, {"slip": {"method": method}}))
+            out[key] = _slim(assess_folder(folder, overrides))
         except Exception as exc:  # a chain bug must not stop the bench: report it
             out[key] = {"error": f"{type(exc).__name__}: {exc}"}
             out[f"{key}_traceback"] = traceback.format_exc(limit=6)
@@ -612,6 +615,13 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
     )
     true_tags = [r["truth"]["tag"] for r in rows]
     cmd = "python -m bench.assess" + (" --quick" if args.quick else "")
+    if args.config:
+        cmd += f" --config '{json.dumps(args.config)}'"
+    if args.slip_methods != "lstm,kcof":
+        cmd += f" --slip-methods {args.slip_methods}"
+    if args.out_dir.resolve() != RESULTS_DIR.resolve():
+        out = args.out_dir.resolve()
+        cmd += f" --out-dir {out.relative_to(REPO) if out.is_relative_to(REPO) else out}"
     lines = [
         "# Assessment benchmark: quaketag vs the conventional baseline",
         "",
@@ -790,7 +800,16 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated slip methods for the chain's step 3; the first is the headline, "
         "the others are compared in their own table",
     )
+    parser.add_argument(
+        "--config",
+        type=json.loads,
+        default={},
+        help="chain config overrides (JSON) merged into every run, e.g. "
+        '\'{"drift": {"height_filter": true}}\'',
+    )
     args = parser.parse_args(argv)
+    if not isinstance(args.config, dict):
+        raise ValueError(f"--config must be a JSON object of chain steps, got {args.config!r}")
     slip_methods = [m.strip() for m in args.slip_methods.split(",") if m.strip()]
     if not slip_methods:
         raise ValueError("--slip-methods names no method")
@@ -815,7 +834,8 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     print(f"assessing {len(specs)} scenario(s) ...", flush=True)
     with _pool(args.processes) as pool:
-        assessed = pool.map(assess_one, [(str(folders[s.name]), slip_methods) for s in specs])
+        jobs = [(str(folders[s.name]), slip_methods, args.config) for s in specs]
+        assessed = pool.map(assess_one, jobs)
     assess_s = time.perf_counter() - t0
 
     rows = []
