@@ -18,8 +18,18 @@ from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, select, text
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import (
+    BigInteger,
+    DateTime,
+    Integer,
+    LargeBinary,
+    String,
+    delete,
+    func,
+    select,
+    text,
+)
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 
 from pipeline import contract
@@ -29,6 +39,7 @@ from service.errors import Conflict, Forbidden, InvalidInput, NotFound, ServiceU
 from service.store.models import (
     EVENT_STATUSES,
     Assessment,
+    Base,
     Building,
     Chunk,
     Device,
@@ -458,19 +469,80 @@ def _marks(mark: str, n: int) -> str:
 
 
 def _insert_rows(session: Session, table: str, columns: Sequence[str], rows: list[tuple]) -> None:
-    """``rows`` into ``table`` in the session's transaction, :data:`ROWS_PER_INSERT` a statement.
+    """``rows`` into ``table`` in the session's transaction.
 
-    A multi-row ``INSERT ... VALUES (...), (...)`` with the driver's own parameters, not an
-    ``executemany``: SQLite steps (and releases the GIL) once per statement instead of once
-    per row, and a thread that gives the GIL up a thousand times a batch waits for it as
-    often while the workers run; PostgreSQL gets one round trip per statement. The values
-    must be what the driver takes as they are (:func:`_bind_value` for the others).
+    On SQLite a multi-row ``INSERT ... VALUES (...), (...)``, :data:`ROWS_PER_INSERT` a
+    statement, with the driver's own parameters, not an ``executemany``: SQLite steps (and
+    releases the GIL) once per statement instead of once per row, and a thread that gives
+    the GIL up a thousand times a batch waits for it as often while the workers run. On
+    PostgreSQL (psycopg) a binary ``COPY`` (:func:`_copy_rows`). The values must be what
+    the driver takes as they are (:func:`_bind_value` for the others).
     """
+    if not rows:
+        return
+    if session.get_bind().dialect.driver == "psycopg":
+        _copy_rows(session, table, columns, rows)
+        return
     conn, one = session.connection(), _marks(_placeholder(session), len(columns))
     for i in range(0, len(rows), ROWS_PER_INSERT):
         part = rows[i : i + ROWS_PER_INSERT]
         sql = f"INSERT INTO {table} ({', '.join(columns)}) VALUES {', '.join([one] * len(part))}"
         conn.exec_driver_sql(sql, tuple(v for row in part for v in row))
+
+
+_COPY_TYPES = {
+    BigInteger: "int8",
+    Integer: "int4",
+    String: "text",  # varchar(n) shares text's binary form; the column's limit still applies
+    LargeBinary: "bytea",
+}
+"""PostgreSQL's name for each column type a binary ``COPY`` writes (SQLAlchemy type classes)."""
+
+
+def _copy_type(column) -> str:
+    impl = getattr(column.type, "impl", column.type)  # a TypeDecorator's underlying type
+    if isinstance(impl, DateTime):
+        return "timestamptz" if impl.timezone else "timestamp"
+    for kind, name in _COPY_TYPES.items():
+        if isinstance(impl, kind):
+            return name
+    raise ValueError(f"column {column.name} of type {column.type!r} has no binary COPY type here")
+
+
+def _copy_rows(session: Session, table: str, columns: Sequence[str], rows: list[tuple]) -> None:
+    """``rows`` into ``table`` with one binary ``COPY ... FROM STDIN`` on the session's
+    connection, inside its transaction.
+
+    Measured on this machine's PostgreSQL (1000 rows of a 4 KB payload, one commit): 26-44 ms
+    and 3 ms of client CPU, against 54-65 ms and 17-27 ms for the multi-row ``INSERT``. A
+    driver error becomes SQLAlchemy's exception (``IntegrityError`` for a key stored
+    meanwhile, which :func:`store_chunks_of_devices` retries; ``OperationalError`` for a
+    server that went away, which the callers answer 503), as if SQLAlchemy had run it; a
+    lost connection is invalidated so that the pool does not hand it out again.
+    """
+    table_columns = Base.metadata.tables[table].c
+    types = [_copy_type(table_columns[name]) for name in columns]
+    sql = f"COPY {table} ({', '.join(columns)}) FROM STDIN (FORMAT BINARY)"
+    conn = session.connection()
+    dialect = conn.dialect
+    raw = conn.connection.driver_connection
+    try:
+        with raw.cursor() as cursor, cursor.copy(sql) as copy:
+            copy.set_types(types)
+            for row in rows:
+                copy.write_row(row)
+    except dialect.loaded_dbapi.Error as exc:
+        lost = dialect.is_disconnect(exc, raw, None)
+        if lost:
+            conn.invalidate(exc)
+        raise DBAPIError.instance(
+            sql,
+            None,
+            exc,
+            dialect.loaded_dbapi.Error,
+            connection_invalidated=lost,
+            dialect=dialect,
+        ) from exc
 
 
 def store_noise(

@@ -9,7 +9,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 import pytest
-from sqlalchemy import event, func, select
+from sqlalchemy import func, select
 
 from service import wire
 from service.api.app import BodySizeLimit
@@ -407,25 +407,23 @@ def test_noise_json_needs_two_samples_and_no_extras(client, tokens):
     assert r.status_code == 422
 
 
-def test_a_concurrent_insert_of_the_same_seq_is_resolved(sessions, tokens):
-    # another writer stores seq 4 between this request's read and its insert
+def test_a_concurrent_insert_of_the_same_seq_is_resolved(sessions, tokens, monkeypatch):
+    # another writer stores seq 4 between this request's read and its write (an INSERT
+    # on SQLite, a binary COPY on PostgreSQL: the write itself is wrapped)
     frame, forged = make_frame(A, 4), make_frame(A, 5)
     other = sessions()
     raced = []
+    write = repository._insert_rows
 
-    def race(_conn, _cursor, statement, *_args):
-        # the store's INSERT of the chunks, however it is sent (driver SQL included)
-        if statement.startswith("INSERT INTO chunks") and not raced:
+    def race(session, table, columns, rows):
+        if table == "chunks" and not raced:
             raced.append(True)
             repository.store_chunks(other, A, [frame, make_frame(A, 5, seed=99)])
+        write(session, table, columns, rows)
 
-    engine = sessions.kw["bind"]
-    event.listen(engine, "before_cursor_execute", race)
-    try:
-        with sessions() as session:
-            report = repository.store_chunks(session, A, [frame, forged])
-    finally:
-        event.remove(engine, "before_cursor_execute", race)
+    monkeypatch.setattr(repository, "_insert_rows", race)
+    with sessions() as session:
+        report = repository.store_chunks(session, A, [frame, forged])
     other.close()
     assert raced
     assert report.accepted == []
