@@ -51,7 +51,7 @@ from pipeline.height_filter import MIN_FLOORS, HeightFilter, fit_height_filter
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 6
+CONFIG_VERSION = 7
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
@@ -66,7 +66,9 @@ floor is contested only by two or more outvoted phones, a building with unknown 
 red when a known story's band reaches red, the softer corner widens a band only where
 its rise beats the phones' noise (``_widen_for_corner``), and the point estimate is less
 the lift that noise gives a peak (``drift.noise_bias_correction``). 6: step 6a, the filter
-over height (``drift.height_filter``, :mod:`pipeline.height_filter`), off by default."""
+over height (``drift.height_filter``, :mod:`pipeline.height_filter`), off by default. 7: a
+floor is re-anchored on its phones' own clocks when they make another time base 20 times
+likelier than the sync's (:func:`_reanchor_floors`), not only when they all agree."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -488,8 +490,9 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
             start_s=starts,
             max_offset_s=cfg["sync"]["max_offset_s"],
             clock_sd_s=cfg["sync"]["ntp_sd_s"],
-            floor_band_hz=(0.1, top),
+            floor_band_hz=(0.1, float(__import__("os").environ.get("QT_TOP", top))),
             coarse_band_hz=(0.1, min(0.5, top / 2)),
+            floor_rank=int(__import__("os").environ.get("QT_RANK", 2)),
         )
     except ValueError as exc:
         for p in phones:
@@ -503,35 +506,59 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
         p.clock_trusted = bool(offsets.clock_trusted[i])
 
 
+REANCHOR_MIN_LIKELIHOOD_RATIO = 20.0
+"""How much likelier a floor's own clocks must make another time base before it replaces
+the cross-floor one (:func:`_reanchor_floors`)."""
+
+
 def _reanchor_floors(phones: list[_Phone], cfg: dict) -> None:
-    """Trust a floor's own clocks over a cross-floor lag that contradicts them all.
+    """Trust a floor's own clocks over a cross-floor lag that they contradict.
 
     Phones on one floor are tied to each other precisely (same motion); floors
     are tied to each other by a model (modal subspace) that a strongly
-    yielding building can break. If every phone of a floor with at least two
-    phones comes out shifted by the same amount, well beyond NTP's error,
-    while its phones' clocks agree among themselves, the alternative, that
-    all of them are off by that same amount, is far less likely (about 0.1
-    each, independently, and agreeing within milliseconds) than a wrong
-    cross-floor lag. Such a floor keeps its within-floor offsets and is
-    re-anchored on the median of its phones' own clocks; its uncertainty
-    becomes the NTP error of that median.
+    yielding building can break. With the floor's relative offsets fixed, a
+    shift s of its whole time base is judged by its phones' own clocks alone:
+    L(s) = prod_p [(1 - q) N(o_p - s; 0, sd) + q U], each clock NTP-synced (sd
+    ``sync.ntp_sd_s``) or, with probability q = ``sync.CLOCK_OUTLIER_PROB``, off
+    anywhere in +/- ``sync.CLOCK_OUTLIER_MAX_S`` (the sync's own prior),
+    maximised over a grid of shifts. If the best shift is beyond 3 sd, at least
+    two phones agree with it within 3 sd, and it is
+    ``REANCHOR_MIN_LIKELIHOOD_RATIO`` times likelier than the time base the sync
+    gave (s = 0), the floor is re-anchored on it, keeping its relative offsets;
+    its uncertainty becomes the NTP error of the agreeing phones' mean. So a
+    floor whose phones all agree on a shift moves (the clocks' 0.1 chance each
+    of being off, agreeing within milliseconds, is far smaller than that of a
+    wrong cross-floor lag), and so does one where two NTP-synced phones
+    agree while the sync anchored it on a lone clock (b10-red-2 in bench/assess.py:
+    floor 1, anchored on a phone 197 ms off, two outliers and two good clocks).
     """
     ntp_sd = cfg["sync"]["ntp_sd_s"]
+    q, half = sync.CLOCK_OUTLIER_PROB, sync.CLOCK_OUTLIER_MAX_S
     for f in sorted({p.floor for p in phones}):
         on = [p for p in phones if p.floor == f]
         if len(on) < 2:
             continue
         offsets = np.array([p.offset_s for p in on])
-        centre = float(np.median(offsets))
-        agree = np.abs(offsets - centre) <= 3 * ntp_sd
-        if abs(centre) <= 3 * ntp_sd or agree.sum() < max(2, math.ceil(len(on) / 2)):
+        # the clocks' log-likelihood on a grid of shifts (a tenth of the NTP sd apart) and at 0
+        grid = np.append(
+            np.arange(offsets.min() - 3 * ntp_sd, offsets.max() + 3 * ntp_sd, ntp_sd / 10), 0.0
+        )
+        synced = (1 - q) * stats.norm.pdf(offsets[None, :] - grid[:, None], scale=ntp_sd)
+        log_l = np.sum(np.log(synced + q / (2 * half)), axis=1)
+        shift = float(grid[np.argmax(log_l)])
+        gain = float(log_l.max() - log_l[-1])
+        agree = np.abs(offsets - shift) <= 3 * ntp_sd
+        if (
+            abs(shift) <= 3 * ntp_sd
+            or agree.sum() < 2
+            or gain < math.log(REANCHOR_MIN_LIKELIHOOD_RATIO)
+        ):
             continue
         for p in on:
-            p.offset_s -= centre
+            p.offset_s -= shift
             p.offset_sd_s = max(p.offset_sd_s, ntp_sd / math.sqrt(agree.sum()))
             p.clock_trusted = abs(p.offset_s) <= 3 * ntp_sd
-            p.info["sync_reanchored_s"] = round(-centre, 5)
+            p.info["sync_reanchored_s"] = round(-shift, 5)
 
 
 def _building_grid(phones: list[_Phone], fs: float) -> tuple[float, int]:

@@ -788,6 +788,13 @@ class _Obs:
     sd: float
 
 
+CLOCK_OUTLIER_PROB = 0.1
+"""Prior probability that a phone's own clock is not NTP-synced (``estimate_clock_offsets``)."""
+
+CLOCK_OUTLIER_MAX_S = 1.0
+"""Such a clock is off by anything within +/- this, s (uniform)."""
+
+
 def estimate_clock_offsets(
     records: Sequence[np.ndarray],
     floors: Sequence[int],
@@ -801,8 +808,8 @@ def estimate_clock_offsets(
     coarse_band_hz: tuple[float, float] = (0.1, 0.5),
     floor_rank: int = 2,
     clock_sd_s: float = 0.020,
-    clock_outlier_prob: float = 0.1,
-    clock_outlier_max_s: float = 1.0,
+    clock_outlier_prob: float = CLOCK_OUTLIER_PROB,
+    clock_outlier_max_s: float = CLOCK_OUTLIER_MAX_S,
     cross_floor_sd_s: float = 0.002,
     min_correlation: float = 0.5,
     n_segments: int = 12,
