@@ -525,7 +525,8 @@ def _reanchor_floors(phones: list[_Phone], cfg: dict) -> None:
     two phones agree with it within 3 sd, and it is
     ``REANCHOR_MIN_LIKELIHOOD_RATIO`` times likelier than the time base the sync
     gave (s = 0), the floor is re-anchored on it, keeping its relative offsets;
-    its uncertainty becomes the NTP error of the agreeing phones' mean. So a
+    the part of its phones' sd they share (the least of them: the cross-floor
+    link's, now discarded) becomes the NTP error of the agreeing phones' mean. So a
     floor whose phones all agree on a shift moves (the clocks' 0.1 chance each
     of being off, agreeing within milliseconds, is far smaller than that of a
     wrong cross-floor lag), and so does one where two NTP-synced phones
@@ -554,9 +555,13 @@ def _reanchor_floors(phones: list[_Phone], cfg: dict) -> None:
             or gain < math.log(REANCHOR_MIN_LIKELIHOOD_RATIO)
         ):
             continue
+        # every phone of the floor shares the floor's time base error; the least sd on the
+        # floor is taken as that shared part, replaced by the NTP error of the agreeing clocks
+        shared = min(p.offset_sd_s for p in on)
+        anchor_sd = ntp_sd / math.sqrt(agree.sum())
         for p in on:
             p.offset_s -= shift
-            p.offset_sd_s = max(p.offset_sd_s, ntp_sd / math.sqrt(agree.sum()))
+            p.offset_sd_s = math.sqrt(anchor_sd**2 + p.offset_sd_s**2 - shared**2)
             p.clock_trusted = abs(p.offset_s) <= 3 * ntp_sd
             p.info["sync_reanchored_s"] = round(-shift, 5)
 
