@@ -490,9 +490,8 @@ def _synchronise(phones: list[_Phone], fs: float, cfg: dict) -> None:
             start_s=starts,
             max_offset_s=cfg["sync"]["max_offset_s"],
             clock_sd_s=cfg["sync"]["ntp_sd_s"],
-            floor_band_hz=(0.1, float(__import__("os").environ.get("QT_TOP", top))),
+            floor_band_hz=(0.1, top),
             coarse_band_hz=(0.1, min(0.5, top / 2)),
-            floor_rank=int(__import__("os").environ.get("QT_RANK", 2)),
         )
     except ValueError as exc:
         for p in phones:
