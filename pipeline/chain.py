@@ -51,7 +51,7 @@ from pipeline.height_filter import MIN_FLOORS, HeightFilter, fit_height_filter
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 7
+CONFIG_VERSION = 8
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
@@ -68,7 +68,9 @@ its rise beats the phones' noise (``_widen_for_corner``), and the point estimate
 the lift that noise gives a peak (``drift.noise_bias_correction``). 6: step 6a, the filter
 over height (``drift.height_filter``, :mod:`pipeline.height_filter`), off by default. 7: a
 floor is re-anchored on its phones' own clocks when they make another time base 20 times
-likelier than the sync's (:func:`_reanchor_floors`), not only when they all agree."""
+likelier than the sync's (:func:`_reanchor_floors`), not only when they all agree. 8: in a
+building shaken past the yellow limit, the bands of restored stories carry step 5b's own
+measured error (``drift.restore_error_quantiles``, :func:`_with_restoration_error`)."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -118,6 +120,9 @@ DEFAULT_CONFIG: dict = {
         "restore_min_r2": shear.MIN_R2,
         "restore_min_plastic_cut": shear.MIN_PLASTIC_CUT,
         "restore_min_ductility": shear.MIN_APPARENT_DUCTILITY,
+        # step 5b's own error, 5 % / 95 % quantiles, once past the yellow limit
+        # (_with_restoration_error, bench/results/restore_error.md)
+        "restore_error_quantiles": [-0.374, 0.074],
     },
     "tag": {
         "limits": DEFAULT_DRIFT_LIMITS,
@@ -153,6 +158,17 @@ def merge_config(overrides: dict | None = None) -> dict:
     fs = cfg["stamps"]["grid_fs_hz"]
     if not (isinstance(fs, (int, float)) and not isinstance(fs, bool) and fs > 0):
         raise ValueError(f"stamps.grid_fs_hz must be a positive number, got {fs!r}")
+    quantiles = cfg["drift"]["restore_error_quantiles"]
+    if not (
+        isinstance(quantiles, (list, tuple))
+        and len(quantiles) == 2
+        and all(isinstance(q, (int, float)) and not isinstance(q, bool) for q in quantiles)
+        and -1.0 < quantiles[0] <= 0.0 <= quantiles[1]
+    ):
+        raise ValueError(
+            "drift.restore_error_quantiles must be [q05, q95] with -1 < q05 <= 0 <= q95, "
+            f"got {quantiles!r}"
+        )
     return cfg
 
 
@@ -310,6 +326,8 @@ def assess(
             idr, floor_acc, measured, window, fs, heights, corner, cfg, height
         )
         band = _with_model_error(band, peak, cfg)
+        yellow = drift_limits(building.structure_type, cfg["tag"]["limits"])["yellow"]
+        band = _with_restoration_error(band, peak, restored, yellow, cfg)
         stories = _stories(peak, band, drift.story_sources(filled.floor_source))
         contested = _contested_floors(phones, cfg)
         tag, max_peak, tag_reason = _tag(stories, building.structure_type, cfg, contested)
@@ -1122,6 +1140,33 @@ def _with_model_error(band, peak, cfg):
     extra = z * fraction * peak
     low, high = band
     return -np.hypot(low, extra), np.hypot(high, extra)
+
+
+def _with_restoration_error(band, peak, restored, yellow_limit, cfg):
+    """Add step 5b's own error to the bands of the stories it restored, once the building
+    has been shaken past damage onset (its largest estimated story drift at or over the
+    structure type's yellow limit).
+
+    bench/restore_error.py measures that error with perfect floor records (OpenSees,
+    the other component of each of bench/assess.py's records, so none of its phones or
+    records): where the building's largest restored drift passes the yellow limit, the
+    restored story peaks are one-sided, 5 % / 95 % quantiles of the relative error
+    -37.4 % / +7.4 % (414 stories; a story that yielded a little keeps no permanent drift,
+    see :mod:`pipeline.shear`); below it, -6.8 % / +0.4 % (186 stories, within
+    ``drift.model_error_fraction``). Those quantiles (``drift.restore_error_quantiles``,
+    for the 90 % band) bound the truth at peak / (1 + q): the band's high edge reaches
+    out by peak (1 / (1 + q05) - 1) and its low edge by peak (1 - 1 / (1 + q95)), each in
+    quadrature with what the band holds already.
+    """
+    q05, q95 = cfg["drift"]["restore_error_quantiles"]
+    if band is None or restored is None or not np.any(np.isfinite(peak)):
+        return band
+    if np.nanmax(peak) < yellow_limit:
+        return band
+    up = np.where(restored.applied, (1.0 / (1.0 + q05) - 1.0) * peak, 0.0)
+    down = np.where(restored.applied, (1.0 - 1.0 / (1.0 + q95)) * peak, 0.0)
+    low, high = band
+    return -np.hypot(low, down), np.hypot(high, up)
 
 
 def _shift(x: np.ndarray, samples: float) -> np.ndarray:

@@ -278,6 +278,31 @@ def test_the_model_error_joins_the_bootstrap_band_in_quadrature():
     assert chain._with_model_error(band, np.array([0.01]), off) is band
 
 
+def test_restored_stories_carry_step_5b_error_once_past_the_yellow_limit():
+    """bench/restore_error.py's quantiles, q05 and q95: the truth lies within
+    peak / (1 + q), so the edges reach out by peak (1 / (1 + q05) - 1) and
+    peak (1 - 1 / (1 + q95)), in quadrature with the band, on restored stories only."""
+    from types import SimpleNamespace
+
+    cfg = merge_config({"drift": {"restore_error_quantiles": [-0.375, 0.075]}})
+    peak = np.array([0.012, 0.004])
+    band = (np.array([-0.002, -0.001]), np.array([0.003, 0.001]))
+    restored = SimpleNamespace(applied=np.array([True, False]))
+    low, high = chain._with_restoration_error(band, peak, restored, 0.007, cfg)
+    up, down = 0.012 * (1 / 0.625 - 1), 0.012 * (1 - 1 / 1.075)
+    np.testing.assert_allclose(high, [np.hypot(0.003, up), 0.001])
+    np.testing.assert_allclose(low, [-np.hypot(0.002, down), -0.001])
+    # a building whose every story stays under the yellow limit keeps its band
+    assert chain._with_restoration_error(band, peak / 2, restored, 0.007, cfg) is band
+    assert chain._with_restoration_error(band, peak, None, 0.007, cfg) is band
+
+
+@pytest.mark.parametrize("quantiles", [[0.1, 0.2], [-1.0, 0.1], [-0.3], "wide", [-0.3, True]])
+def test_restore_error_quantiles_are_checked(quantiles):
+    with pytest.raises(ValueError, match="restore_error_quantiles"):
+        merge_config({"drift": {"restore_error_quantiles": quantiles}})
+
+
 def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
     from pipeline.chain import _floor_displacements, _widen_for_corner
     from pipeline.integrate import ShakingWindow
