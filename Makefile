@@ -69,6 +69,7 @@ bench: $(VENV)/.installed-dev
 	$(PY) -m bench.sampling_rate
 	$(PY) -m bench.denoise --ground-motions $(GROUND_MOTIONS)
 	$(PY) -m bench.sync --ground-motions $(GROUND_MOTIONS)
+	$(PY) -m bench.restore_error --ground-motions $(GROUND_MOTIONS)
 	$(PY) -m bench.assess --ground-motions $(GROUND_MOTIONS)
 
 clean:
