@@ -22,9 +22,9 @@ with ``python -m bench.assess --config '{"drift": {"height_filter": true}}'``
 (bench/results/height_filter/): on the 10-story greens, where the drift noise
 is 10-20 % of a story's peak, the median story errors fell from 13.0 / 13.7 /
 11.9 % to 9.3 / 9.7 / 11.5 %. Over the whole bench the sticking stories got
-worse (7.1 % against 6.7 %), the 90 % band held fewer true peaks (85.4 %
-against 89.9 %: the filtered bootstrap draws spread less, while the errors the
-filter cannot see stay), and one red building was tagged yellow. The filter
+worse (7.1 % against 6.7 %) and the 90 % band held fewer true peaks (91.6 %
+against 94.9 % at config v8: the filtered bootstrap draws spread less, while the
+errors the filter cannot see stay); the placards were the same. The filter
 cannot remove errors that a floor's phones share: the floor's time base
 (step 2) and its phones' mean scale error. Both scale with the floor's whole
 motion.
