@@ -17,6 +17,9 @@ buildings, run in this order on every building:
 ``fuse``      Kalman fusion of the sticking phones of each floor (step 4);
 ``bridge``    the floor's motion through intervals where all its phones slide
               (:mod:`pipeline.bridge`);
+``retime``    step 4b: each floor's time base moved onto the ground floor's by an
+              input-output modal model of the building (:mod:`pipeline.modal_sync`,
+              :func:`_modal_retime`), then fused and bridged again;
 ``integrate`` shaking window, ZUPT double integration (step 5);
 ``drift``     coverage, spline over height for floors without usable data,
               story drift, a bootstrap 90 % band (step 6);
@@ -45,13 +48,25 @@ import numpy as np
 from scipy import stats
 from scipy.ndimage import binary_dilation
 
-from pipeline import bridge, consensus, drift, fusion, integrate, io, resample, shear, slip, sync
+from pipeline import (
+    bridge,
+    consensus,
+    drift,
+    fusion,
+    integrate,
+    io,
+    modal_sync,
+    resample,
+    shear,
+    slip,
+    sync,
+)
 from pipeline.denoise import denoise_modwpt
 from pipeline.height_filter import MIN_FLOORS, HeightFilter, fit_height_filter
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, TAGS, drift_limits, tag_for_drift
 from pipeline.times import iso_utc
 
-CONFIG_VERSION = 8
+CONFIG_VERSION = 9
 """2: step 3 uses the shipped LSTM (seed §4.3.7) instead of the KCOF method. 3: the
 floor consensus weighs phones equally and drops windows of persistent disagreement
 (:mod:`pipeline.consensus`); floor-to-floor lags are screened and calibrated against
@@ -70,7 +85,9 @@ over height (``drift.height_filter``, :mod:`pipeline.height_filter`), off by def
 floor is re-anchored on its phones' own clocks when they make another time base 20 times
 likelier than the sync's (:func:`_reanchor_floors`), not only when they all agree. 8: in a
 building shaken past the yellow limit, the bands of restored stories carry step 5b's own
-measured error (``drift.restore_error_quantiles``, :func:`_with_restoration_error`)."""
+measured error (``drift.restore_error_quantiles``, :func:`_with_restoration_error`). 9: step
+4b moves each floor's time base onto the ground floor's through an input-output modal model
+of the building (``sync.modal``, :mod:`pipeline.modal_sync`, :func:`_modal_retime`)."""
 
 DEFAULT_CONFIG: dict = {
     "version": CONFIG_VERSION,
@@ -78,7 +95,16 @@ DEFAULT_CONFIG: dict = {
     "pre_event": {"start_s": 0.5, "end_s": 9.5},
     "denoise": {"method": "modwpt", "wavelet": "db4", "level": 4},
     "slip": {"method": "lstm", "fusion_dilation_s": 0.015},
-    "sync": {"max_offset_s": 2.0, "floor_band_top_hz": 1.5, "ntp_sd_s": 0.02},
+    "sync": {
+        "max_offset_s": 2.0,
+        "floor_band_top_hz": 1.5,
+        "ntp_sd_s": 0.02,
+        # step 4b (_modal_retime): floors retimed on the ground floor by the modal model
+        "modal": True,
+        "modal_min_explained": 0.93,
+        "modal_min_observed_fraction": 0.95,
+        "modal_max_sd_s": 0.01,
+    },
     "consensus": {
         "k_sigma": consensus.K_SIGMA,
         "relative": consensus.RELATIVE,
@@ -158,6 +184,19 @@ def merge_config(overrides: dict | None = None) -> dict:
     fs = cfg["stamps"]["grid_fs_hz"]
     if not (isinstance(fs, (int, float)) and not isinstance(fs, bool) and fs > 0):
         raise ValueError(f"stamps.grid_fs_hz must be a positive number, got {fs!r}")
+    modal = cfg["sync"]
+    if not isinstance(modal["modal"], bool):
+        raise ValueError(f"sync.modal must be true or false, got {modal['modal']!r}")
+    for key, top in (
+        ("modal_min_explained", 1.0),
+        ("modal_min_observed_fraction", 1.0),
+        ("modal_max_sd_s", math.inf),
+    ):
+        value = modal[key]
+        if not (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value <= top
+        ):
+            raise ValueError(f"sync.{key} must be a number in (0, {top:g}], got {value!r}")
     quantiles = cfg["drift"]["restore_error_quantiles"]
     if not (
         isinstance(quantiles, (list, tuple))
@@ -255,6 +294,10 @@ def assess(
                 )
             live = [p for p in live if p.reject_reason is None]
             stage = _align_and_fuse(live, n_floors, fs, cfg, heights, clock)
+        with clock("sync"):
+            modal = _modal_retime(live, stage, n_floors, fs, cfg)
+        if modal["applied"]:
+            stage = _grid_and_fuse(live, n_floors, fs, cfg, heights, clock)
     except _NoShaking:
         return _unknown_result(building, cfg, _rejections(phones, rejected), "no shaking found")
     for p in phones:
@@ -364,6 +407,7 @@ def assess(
                 "end": iso_utc(t_end),
                 "duration_s": round(window.duration_s, 3),
             },
+            "modal_sync": modal,
             "highpass_corner_hz": None if corner is None else round(corner, 4),
             "height_filter": None if height is None else height.provenance(),
             "low_band_restored": _restoration_provenance(restored),
@@ -583,6 +627,89 @@ def _reanchor_floors(phones: list[_Phone], cfg: dict) -> None:
             p.info["sync_reanchored_s"] = round(-shift, 5)
 
 
+MODAL_PAD_S = 5.0
+"""Seconds of record either side of the shaking window that step 4b's spectra include."""
+
+
+def _modal_retime(live: list[_Phone], stage: _Stage, n_floors: int, fs: float, cfg: dict) -> dict:
+    """Step 4b: each floor's time base moved onto the ground floor's by the modal model.
+
+    :func:`pipeline.modal_sync.floor_delays` fits the floors observed through at least
+    ``sync.modal_min_observed_fraction`` of the shaking (a floor bridged through long slips
+    is partly the bridge's guess) against the ground floor. Where the model explains at
+    least ``sync.modal_min_explained`` of their energy (a linear building), every floor
+    whose delay's sd is at most ``sync.modal_max_sd_s`` has its phones' offsets moved up by
+    its delay. What was done, for the provenance (``applied``: some floor moved; the caller
+    then fuses again).
+
+    The phones' offset sd (step 2's, about 10 ms) is kept for the band's clock jitter,
+    although the modal delays are good to 1-3 ms (``sd_ms``). That jitter has been
+    carrying errors the bootstrap cannot see: with step 4b's sd instead, a 3-story frame
+    whose top story yielded (true 0.85 %, estimated 0.58 % under the high-pass, step 5b
+    taking it as elastic) got a band topping at 0.69 % and a green placard against a true
+    yellow (``test_placard_is_never_less_severe_than_the_truth``). Until those errors have
+    terms of their own, the band keeps the wider jitter.
+    """
+    params = cfg["sync"]
+    if not params["modal"]:
+        return {"applied": False, "reason": "off (sync.modal)"}
+    w = slice(stage.window.start, stage.window.end)
+    has_data = np.array([np.any(stage.floors == f) for f in range(n_floors)])
+    observed = stage.fused.observed[w].mean(axis=0)
+    least = params["modal_min_observed_fraction"]
+    good = [f for f in range(n_floors) if has_data[f] and observed[f] >= least]
+    if 0 not in good or len(good) < 3:
+        return {
+            "applied": False,
+            "reason": f"needs the ground floor and two more floors observed through {least:.0%} "
+            "of the shaking",
+        }
+    pad = round(MODAL_PAD_S * fs)
+    seg = slice(max(0, w.start - pad), min(stage.floor_acc.shape[0], w.stop + pad))
+    records = np.nan_to_num(stage.floor_acc[seg][:, good])
+    f1 = integrate.first_mode_hz(stage.floor_acc[w, 0], stage.floor_acc[w, good[-1]], fs)
+    fit = modal_sync.floor_delays(
+        records,
+        fs,
+        good,
+        f1,
+        max_modes=min(8, n_floors - 1),
+        min_explained=params["modal_min_explained"],
+    )
+    if fit is None:
+        return {"applied": False, "reason": "the modal model could not be fitted"}
+    info = {
+        "explained": round(fit.explained, 4),
+        "modes_hz": [round(f, 3) for f in fit.modes_hz],
+        "damping": [round(z, 4) for z in fit.damping],
+        "band_hz": [round(b, 3) for b in fit.band_hz],
+    }
+    if fit.explained < params["modal_min_explained"]:
+        info.update(
+            applied=False,
+            reason=f"the model explains {fit.explained:.1%} of the floors' energy, under "
+            f"{params['modal_min_explained']:.0%}: the building did not respond linearly",
+        )
+        return info
+    floors_info, moved = {}, False
+    for f, delay, sd in zip(fit.floors, fit.delay_s, fit.sd_s, strict=True):
+        accepted = bool(sd <= params["modal_max_sd_s"])
+        floors_info[str(f)] = {
+            "delay_ms": round(1e3 * float(delay), 2),
+            "sd_ms": round(1e3 * float(sd), 2),
+            "accepted": accepted,
+        }
+        if not accepted:
+            continue
+        for p in live:
+            if p.floor == f:
+                p.offset_s += float(delay)
+                p.info["modal_delay_s"] = round(float(delay), 5)
+        moved = moved or bool(delay != 0.0)
+    info.update(applied=moved, floors=floors_info)
+    return info
+
+
 def _building_grid(phones: list[_Phone], fs: float) -> tuple[float, int]:
     """Grid start (s after the epoch) and length covering every phone on building time."""
     starts = [p.own.t0_s - p.offset_s for p in phones]
@@ -637,6 +764,12 @@ def _align_and_fuse(live, n_floors, fs, cfg, heights, clock) -> _Stage:
     with clock("sync"):
         _synchronise(live, fs, cfg)
         _reanchor_floors(live, cfg)
+    return _grid_and_fuse(live, n_floors, fs, cfg, heights, clock)
+
+
+def _grid_and_fuse(live, n_floors, fs, cfg, heights, clock) -> _Stage:
+    """:func:`_align_and_fuse` after step 2: the phones' current clock offsets kept."""
+    with clock("sync"):
         grid_t0, n_grid = _building_grid(live, fs)
         for p in live:
             _to_building_grid(p, grid_t0, n_grid, fs, cfg)

@@ -101,6 +101,68 @@ def test_clock_offsets_are_recovered(full):
     assert np.max(np.abs(errors - np.median(errors))) < 0.02
 
 
+def test_step_4b_puts_every_floor_on_the_ground_floors_time_base(full_folder, tmp_path):
+    """The modal retiming against the truth: the simulator's clocks, each phone's anti-alias
+    delay (a causal Butterworth: its group delay at low frequency, which aligning needs too)
+    and 60 ms more on every floor-2 clock, where step 2 alone goes wrong."""
+    import shutil
+
+    from scipy import signal
+
+    from clients.sim.sensor import anti_alias_sos, phone_model
+
+    def record_delay_s(model: str) -> float:
+        b, a = signal.sos2tf(anti_alias_sos(phone_model(model), 2000.0))
+        return float(signal.group_delay((b, a), w=[1.0], fs=2000.0)[1][0]) / 2000.0
+
+    source, truth = full_folder
+    folder = shutil.copytree(source, tmp_path / "shifted")
+    for csv in folder.glob("c3-f2-*.csv"):
+        if not csv.name.endswith(".slip.csv"):
+            head, *rows = csv.read_text().splitlines()
+            moved = [f"{float(r.split(',', 1)[0]) + 0.06:.6f},{r.split(',', 1)[1]}" for r in rows]
+            csv.write_text("\n".join([head, *moved]) + "\n")
+    true = {
+        d["device_id"]: d["clock_offset_s"]
+        + record_delay_s(d["model"])
+        + (0.06 if d["floor"] == 2 else 0.0)
+        for d in truth["devices"]
+    }
+
+    def floor_errors_ms(result):
+        used = [p for p in result["provenance"]["phones"] if p["used"]]
+        err = [
+            np.median([p["clock_offset_s"] - true[p["device_id"]] for p in used if p["floor"] == f])
+            for f in range(4)
+        ]
+        return 1e3 * (np.array(err) - err[0])
+
+    result = assess_folder(folder)
+    modal = result["provenance"]["modal_sync"]
+    assert modal["applied"] is True and modal["explained"] > 0.95
+    assert set(modal["floors"]) == {"0", "1", "2", "3"}
+    json.dumps(modal)  # plain JSON types in the provenance
+    with_4b = floor_errors_ms(result)
+    step_2_alone = floor_errors_ms(assess_folder(folder, {"sync": {"modal": False}}))
+    assert np.max(np.abs(with_4b)) < 3.0, with_4b
+    assert np.max(np.abs(step_2_alone)) > 6.0, step_2_alone
+
+
+@pytest.mark.parametrize(
+    ("params", "match"),
+    [
+        ({"modal": 1}, "true or false"),
+        ({"modal_min_explained": 0}, "modal_min_explained"),
+        ({"modal_min_explained": 1.5}, "modal_min_explained"),
+        ({"modal_min_observed_fraction": "0.9"}, "modal_min_observed_fraction"),
+        ({"modal_max_sd_s": -0.01}, "modal_max_sd_s"),
+    ],
+)
+def test_step_4b_settings_are_checked(params, match):
+    with pytest.raises(ValueError, match=match):
+        merge_config({"sync": params})
+
+
 def test_floor_without_phones_is_interpolated(tmp_path):
     folder, _ = build(tmp_path, skip=(2,))
     result = assess_folder(folder)
