@@ -25,8 +25,18 @@
    :func:`pipeline.sync.dtw` against dtaidistance's C ``warping_path`` on the
    same two 12,000-sample phone records with the same band.
 
-Run: ``.venv/bin/python -m bench.assess [--quick] [--regenerate] [--ground-motions DIR]``
-(writes bench/results/assess.md, .json and .png).
+4. With ``--calibrated`` every phone is first calibrated the seed's way (§3.3.1):
+   its six static positions are recorded by the simulator with the phone's own
+   sensor errors, noise, anti-alias filter and quantisation
+   (:func:`clients.sim.sensor.record_phone`, ``CALIBRATION_S`` each), fitted
+   by :func:`pipeline.calibration.six_position_calibration`, and the result
+   laid beside the phone's recording as ``<stem>.calibration.json`` (in
+   ``bench/.cache/assess-calibrated/``, the recordings linked, not copied),
+   which :func:`pipeline.io.read_folder` applies. The phones' uncalibrated
+   scale errors (0.8-2.2 % per axis) are what this shows the cost of.
+
+Run: ``.venv/bin/python -m bench.assess [--quick] [--regenerate] [--calibrated]
+[--ground-motions DIR]`` (writes bench/results/assess.md, .json and .png).
 """
 
 from __future__ import annotations
@@ -59,12 +69,14 @@ from bench.paths import DEFAULT_GROUND_MOTIONS, REPO, RESULTS_DIR
 from bench.slip_data import TEST_EVENTS as HELD_OUT_EVENTS  # the slip LSTM never saw these
 from clients.sim import building as building_model
 from clients.sim import scenario as sim_scenario
+from clients.sim import sensor as sim_sensor
 from clients.sim.groundmotion import GroundMotion, pad_quiet, read_ground_motion, resample
 from pipeline import resample as pl_resample
 from pipeline import sync
 from pipeline.baseline import assess_baseline
 from pipeline.io import read_folder
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS
+from pipeline.units import STANDARD_GRAVITY_M_S2
 
 CACHE_DIR = REPO / "bench" / ".cache" / "assess"
 SIM_SOURCES = sorted((REPO / "clients" / "sim").glob("*.py"))
@@ -270,6 +282,62 @@ def generate_one(job: tuple[ScenarioSpec, str, str]) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return {"name": spec.name, "generation_s": meta["generation_s"]}
+
+
+CALIBRATION_S = 10.0
+"""Seconds the simulated phone lies still in each of the six calibration positions."""
+
+CALIBRATED_CACHE_DIR = REPO / "bench" / ".cache" / "assess-calibrated"
+
+
+def six_position_sidecar(device: dict, seed: int) -> dict:
+    """The calibration document of one simulated phone (its truth entry ``device``).
+
+    The phone's six static recordings, simulated with its own sensor errors (the truth's
+    ``sensor.sensor_errors``) and its model's noise, filter and quantisation, fitted by
+    :func:`pipeline.calibration.six_position_calibration`.
+    """
+    from pipeline.calibration import POSITIONS, six_position_calibration
+
+    errors = sim_sensor.SensorErrors(
+        scale=np.array(device["sensor"]["sensor_errors"]["scale"]),
+        bias_m_s2=np.array(device["sensor"]["sensor_errors"]["bias_m_s2"]),
+    )
+    model = sim_sensor.phone_model(device["model"])
+    fs = sim_scenario.FS_SIM_HZ
+    t = np.arange(round(CALIBRATION_S * fs)) / fs
+    rng = np.random.default_rng(seed)
+    recordings = {}
+    for k, position in enumerate(POSITIONS):
+        force = np.zeros((t.size, 3))
+        force[:, k // 2] = STANDARD_GRAVITY_M_S2 if k % 2 == 0 else -STANDARD_GRAVITY_M_S2
+        rec = sim_sensor.record_phone(
+            t, force, fs, model, rng, start_epoch_s=0.0, errors=errors,
+            timing=sim_sensor.TimingModel.ideal(),
+        )  # fmt: skip
+        recordings[position] = rec.acc_m_s2[round(0.5 * model.rate_hz) :]  # filter settled
+    return six_position_calibration(recordings).to_dict()
+
+
+def calibrated_copy(folder: Path) -> Path:
+    """``folder`` with a six-position calibration beside every phone (module docstring, 4)."""
+    out = CALIBRATED_CACHE_DIR / folder.name
+    if (out / "bench_scenario.json").exists():
+        return out
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for item in folder.iterdir():
+        (tmp / item.name).symlink_to(item.resolve())
+    truth = json.loads((folder / "truth" / "truth.json").read_text())
+    for index, device in enumerate(truth["devices"]):
+        doc = six_position_sidecar(device, seed=truth["seed"] * 1000 + index)
+        (tmp / f"{device['device_id']}.calibration.json").write_text(json.dumps(doc) + "\n")
+    (tmp / "bench_scenario.json").unlink()
+    shutil.copy(folder / "bench_scenario.json", tmp / "bench_scenario.json")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out
 
 
 def ensure_generated(
@@ -615,6 +683,8 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
     )
     true_tags = [r["truth"]["tag"] for r in rows]
     cmd = "python -m bench.assess" + (" --quick" if args.quick else "")
+    if args.calibrated:
+        cmd += " --calibrated"
     if args.config:
         cmd += f" --config '{json.dumps(args.config)}'"
     if args.slip_methods != "lstm,kcof":
@@ -791,6 +861,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help=f"only {len(QUICK)} scenarios")
     parser.add_argument("--regenerate", action="store_true", help="ignore the cache")
+    parser.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate every phone by the six-position method first (module docstring, 4)",
+    )
     parser.add_argument("--ground-motions", type=Path, default=DEFAULT_GROUND_MOTIONS)
     parser.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
@@ -829,6 +904,8 @@ def main(argv: list[str] | None = None) -> None:
     folders = ensure_generated(
         [*specs, t_spec], gm_dir, regenerate=args.regenerate, processes=args.processes
     )
+    if args.calibrated:
+        folders = {name: calibrated_copy(path) for name, path in folders.items()}
     generation_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -30,6 +30,14 @@ output row per input row is a contract promise of later steps (``quaketag
 slip``). Cleaning repeated, backwards and bursty stamps is
 :func:`pipeline.resample.clean_stamps`' job.
 
+A folder may also hold, beside a phone's pair, ``<stem>.calibration.json``: the
+phone's six-position calibration as ``quaketag calibrate --out`` writes it (seed
+§3.3.1). Not in CONTRACT §1 (whose folders have none, and read as before): an
+uncalibrated phone's scale error (about 1-2 % per axis) reaches the drift of a
+tall building's stories, whose floors move nearly together. :func:`read_folder`
+applies it (seed Eq. 3-12, per axis) to the phone's readings; a calibration
+without its recording is ignored.
+
 Errors are ``ValueError`` with a sentence naming the file and the problem;
 :func:`read_folder` turns a phone's error into a failure entry and goes on
 with the other phones (one bad phone never stops a building).
@@ -38,7 +46,7 @@ with the other phones (one bad phone never stops a building).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -236,6 +244,8 @@ class PhoneRecording:
     acc_m_s2: np.ndarray
     source_format: str
     warnings: tuple[str, ...] = ()
+    calibration_file: str | None = None
+    """The ``<stem>.calibration.json`` applied to ``acc_m_s2``, if any (module docstring)."""
 
     @property
     def device_id(self) -> str:
@@ -432,13 +442,35 @@ class FolderReading:
         return out
 
 
+CALIBRATION_SUFFIX = ".calibration.json"
+"""A phone's six-position calibration beside its pair: ``<stem>.calibration.json``."""
+
+
+def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
+    """``recording`` with the calibration document at ``path`` applied (seed Eq. 3-12).
+
+    ValueError naming the file when it is not a calibration document (or not JSON).
+    """
+    from pipeline.calibration import Calibration  # calibration reads recordings: no cycle
+
+    path = Path(path)
+    try:
+        calibration = Calibration.from_dict(_read_json(path))
+    except ValueError as exc:
+        raise ValueError(f"{path.name}: {exc}") from None
+    acc = calibration.apply(recording.acc_m_s2)
+    acc.setflags(write=False)
+    return replace(recording, acc_m_s2=acc, calibration_file=path.name)
+
+
 def read_folder(folder: str | Path) -> FolderReading:
     """Read ``building.json`` and every ``<stem>.csv`` + ``<stem>.json`` pair in ``folder``.
 
     Subfolders (a simulator's ``truth/``) are ignored. A missing or invalid
     ``building.json`` (or a folder that is not one) is a ValueError; a phone
-    that fails to read, a CSV or JSON without its partner, and a repeated
-    device_id become failure entries and the other phones are still read.
+    that fails to read (its calibration too, when it has one), a CSV or JSON without its
+    partner, and a repeated device_id become failure entries and the other phones are
+    still read.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -450,7 +482,11 @@ def read_folder(folder: str | Path) -> FolderReading:
 
     building_stem = Path(contract.BUILDING_FILE).stem
     csv_stems = {p.stem for p in folder.glob("*.csv") if p.is_file()}
-    json_stems = {p.stem for p in folder.glob("*.json") if p.is_file()} - {building_stem}
+    json_stems = {
+        p.stem
+        for p in folder.glob("*.json")
+        if p.is_file() and not p.name.endswith(CALIBRATION_SUFFIX)
+    } - {building_stem}
     failures: list[tuple[str, str]] = []
     failed_metadata: dict[str, PhoneMetadata] = {}
 
@@ -477,6 +513,9 @@ def read_folder(folder: str | Path) -> FolderReading:
             recording = read_recording(
                 folder / f"{stem}.csv", folder / f"{stem}.json", building=building
             )
+            calibration = folder / f"{stem}{CALIBRATION_SUFFIX}"
+            if calibration.is_file():
+                recording = calibrated(recording, calibration)
         except ValueError as exc:
             failures.append((stem, str(exc)))
             remember_metadata(stem)

@@ -240,3 +240,51 @@ def test_read_folder_without_valid_building_is_an_error(tmp_path, content):
         (tmp_path / "building.json").write_text(content)
     with pytest.raises(ValueError, match=r"building\.json"):
         read_folder(tmp_path)
+
+
+def _calibration_doc(scale_diag, bias):
+    from pipeline.calibration import Calibration
+
+    E = np.column_stack([np.diag(scale_diag), bias])
+    return Calibration(E=E).to_dict()
+
+
+def test_a_calibration_beside_a_pair_is_applied_to_that_phone_only(tmp_path):
+    """Seed Eq. 3-12 per axis, (a - B) / (1 + S_ii), against the closed form."""
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    for stem in ("b17-f0-p01", "b17-f1-p01"):
+        write_pair(tmp_path, stem, contract.CSV_HEADER, contract_rows(), meta(stem))
+    scale, bias = [0.02, -0.015, 0.01], [0.1, -0.2, 0.15]
+    path = tmp_path / "b17-f1-p01.calibration.json"
+    path.write_text(json.dumps(_calibration_doc(scale, bias)))
+    (tmp_path / "gone.calibration.json").write_text(json.dumps(_calibration_doc(scale, bias)))
+
+    reading = read_folder(tmp_path)
+    assert reading.failures == ()  # the lone calibration is ignored, not a phone
+    plain, cal = reading.recordings
+    assert plain.calibration_file is None
+    np.testing.assert_array_equal(plain.acc_m_s2, np.array(ACC))
+    assert cal.calibration_file == "b17-f1-p01.calibration.json"
+    expected = (np.array(ACC) - np.array(bias)) / (1.0 + np.array(scale))
+    np.testing.assert_allclose(cal.acc_m_s2, expected, rtol=0, atol=1e-12)
+    assert not cal.acc_m_s2.flags.writeable
+    np.testing.assert_array_equal(cal.time_s, plain.time_s)
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("{not json", "not valid JSON"),
+        (json.dumps({"format": "other", "version": 1}), "version-1"),
+        (json.dumps({"format": "quaketag-calibration", "version": 1}), "lacks"),
+    ],
+)
+def test_a_bad_calibration_rejects_its_phone_and_names_the_file(tmp_path, content, needle):
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    for stem in ("b17-f0-p01", "b17-f1-p01"):
+        write_pair(tmp_path, stem, contract.CSV_HEADER, contract_rows(), meta(stem))
+    (tmp_path / "b17-f1-p01.calibration.json").write_text(content)
+    reading = read_folder(tmp_path)
+    assert [r.device_id for r in reading.recordings] == ["b17-f0-p01"]
+    ((stem, reason),) = reading.failures
+    assert stem == "b17-f1-p01" and "b17-f1-p01.calibration.json" in reason and needle in reason
