@@ -61,6 +61,7 @@ from scipy import signal
 
 from pipeline import wavelets
 from pipeline.checks import sampling_rate_hz
+from pipeline.filters import butter_sos
 
 __all__ = [
     "DEFAULT_KEEP_BELOW_HZ",
@@ -273,6 +274,6 @@ def lowpass_butterworth(
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= 12:
         raise ValueError(f"order must be an integer from 1 to 12, got {order!r}.")
     x, bad = _check_signal(acc_m_s2)
-    sos = signal.butter(int(order), cutoff_hz, fs=fs, output="sos")
+    sos = butter_sos(int(order), cutoff_hz, fs=fs)
     padlen = min(3 * (2 * sos.shape[0] + 1), x.size - 1)
     return _finish(signal.sosfiltfilt(sos, x, padlen=padlen), bad)

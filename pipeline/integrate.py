@@ -33,6 +33,8 @@ from scipy import signal
 from scipy.integrate import cumulative_trapezoid
 from scipy.ndimage import uniform_filter1d
 
+from pipeline.filters import butter_sos
+
 ENVELOPE_WINDOW_S = 0.5
 """Moving-RMS window for the shaking envelope."""
 
@@ -239,7 +241,7 @@ def highpass_zero_phase(x: np.ndarray, fs: float, corner_hz: float) -> np.ndarra
     """Zero-phase (forward-backward) Butterworth high-pass along axis 0."""
     if not 0 < corner_hz < fs / 2:
         raise ValueError(f"high-pass corner {corner_hz} Hz must lie in (0, {fs / 2})")
-    sos = signal.butter(HIGHPASS_ORDER, corner_hz, btype="highpass", fs=fs, output="sos")
+    sos = butter_sos(HIGHPASS_ORDER, corner_hz, btype="highpass", fs=fs)
     return signal.sosfiltfilt(sos, x, axis=0, padtype=None)
 
 

@@ -60,6 +60,7 @@ import numpy as np
 from scipy import optimize, signal
 
 from pipeline import integrate
+from pipeline.filters import butter_sos
 
 FLOW_FRACTION = 0.75
 """A story flows while loading at over this share of its peak force on that side."""
@@ -193,7 +194,7 @@ def _smoothed(s: np.ndarray, fs: float, corner_hz: float) -> np.ndarray:
     peak every threshold is drawn from (2 Hz at the 4-story buildings' 0.5 Hz).
     """
     top = min(FORCE_SMOOTHING_CORNERS * corner_hz, 0.4 * fs)
-    return signal.sosfiltfilt(signal.butter(2, top, fs=fs, output="sos"), s)
+    return signal.sosfiltfilt(butter_sos(2, top, fs=fs), s)
 
 
 def _apparent_ductility(d: np.ndarray, push: np.ndarray, elastic: np.ndarray) -> float:

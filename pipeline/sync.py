@@ -47,6 +47,7 @@ from scipy import fft as sp_fft
 from scipy import signal
 
 from pipeline.checks import sampling_rate_hz
+from pipeline.filters import butter_sos
 
 __all__ = [
     "DTW_METHODS",
@@ -150,9 +151,9 @@ def _bandpass(
         raise ValueError(f"band_hz must be (low, high) with 0 <= low < high, got {band_hz}.")
     hi = min(hi, 0.95 * nyquist)
     if lo > 0:
-        sos = signal.butter(4, [lo, hi], btype="bandpass", fs=fs, output="sos")
+        sos = butter_sos(4, (lo, hi), btype="bandpass", fs=fs)
     else:
-        sos = signal.butter(4, hi, btype="lowpass", fs=fs, output="sos")
+        sos = butter_sos(4, hi, fs=fs)
     filtered = signal.sosfiltfilt(sos, _fill_gaps(x))
     return np.where(weight > 0, filtered, 0.0), weight
 
