@@ -1441,7 +1441,7 @@ def _phone_provenance(p: _Phone) -> dict:
         "used": p.reject_reason is None,
         "reason": p.reject_reason,
         "stamps": list(p.stamp_notes),
-        "calibration": p.rec.calibration_file,
+        "calibration": p.rec.calibration_source,
         "clock_offset_s": round(p.offset_s, 5),
         "clock_offset_sd_s": round(p.offset_sd_s, 5),
         "clock_trusted": p.clock_trusted,

@@ -244,8 +244,9 @@ class PhoneRecording:
     acc_m_s2: np.ndarray
     source_format: str
     warnings: tuple[str, ...] = ()
-    calibration_file: str | None = None
-    """The ``<stem>.calibration.json`` applied to ``acc_m_s2``, if any (module docstring)."""
+    calibration_source: str | None = None
+    """Where the calibration applied to ``acc_m_s2`` came from, if any: the sidecar's file
+    name (module docstring) or the service's device registration."""
 
     @property
     def device_id(self) -> str:
@@ -446,21 +447,28 @@ CALIBRATION_SUFFIX = ".calibration.json"
 """A phone's six-position calibration beside its pair: ``<stem>.calibration.json``."""
 
 
-def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
-    """``recording`` with the calibration document at ``path`` applied (seed Eq. 3-12).
-
-    ValueError naming the file when it is not a calibration document (or not JSON).
-    """
+def with_calibration(recording: PhoneRecording, doc: object, source: str) -> PhoneRecording:
+    """``recording`` with the calibration document ``doc`` (parsed JSON, as ``quaketag
+    calibrate`` writes it) applied, seed Eq. 3-12 per axis; ``source`` names where it came
+    from. ValueError naming ``source`` when ``doc`` is not a calibration document."""
     from pipeline.calibration import Calibration  # calibration reads recordings: no cycle
 
-    path = Path(path)
     try:
-        calibration = Calibration.from_dict(_read_json(path))
+        calibration = Calibration.from_dict(doc)
     except ValueError as exc:
-        raise ValueError(f"{path.name}: {exc}") from None
+        raise ValueError(f"{source}: {exc}") from None
     acc = calibration.apply(recording.acc_m_s2)
     acc.setflags(write=False)
-    return replace(recording, acc_m_s2=acc, calibration_file=path.name)
+    return replace(recording, acc_m_s2=acc, calibration_source=source)
+
+
+def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
+    """``recording`` with the sidecar at ``path`` applied (:func:`with_calibration`).
+
+    ValueError naming the file when it is not JSON or not a calibration document.
+    """
+    path = Path(path)
+    return with_calibration(recording, _read_json(path), path.name)
 
 
 def read_folder(folder: str | Path) -> FolderReading:

@@ -262,9 +262,9 @@ def test_a_calibration_beside_a_pair_is_applied_to_that_phone_only(tmp_path):
     reading = read_folder(tmp_path)
     assert reading.failures == ()  # the lone calibration is ignored, not a phone
     plain, cal = reading.recordings
-    assert plain.calibration_file is None
+    assert plain.calibration_source is None
     np.testing.assert_array_equal(plain.acc_m_s2, np.array(ACC))
-    assert cal.calibration_file == "b17-f1-p01.calibration.json"
+    assert cal.calibration_source == "b17-f1-p01.calibration.json"
     expected = (np.array(ACC) - np.array(bias)) / (1.0 + np.array(scale))
     np.testing.assert_allclose(cal.acc_m_s2, expected, rtol=0, atol=1e-12)
     assert not cal.acc_m_s2.flags.writeable

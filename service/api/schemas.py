@@ -23,9 +23,11 @@ from pydantic import (
     Field,
     PlainSerializer,
     StringConstraints,
+    field_validator,
     model_validator,
 )
 
+from pipeline.calibration import Calibration
 from pipeline.contract import ID_PATTERN
 from service.wire import ChunkBatchJSON, ChunkJSON, NoiseJSON
 
@@ -146,6 +148,18 @@ class DeviceIn(_ContractDoc):
     start_epoch_s: float | None = Field(
         None, description="only for app exports with relative time (CONTRACT §1); unused here"
     )
+    calibration: dict[str, Any] | None = Field(
+        None,
+        description="the phone's six-position calibration as `quaketag calibrate --out` "
+        "writes it (seed §3.3.1); applied to its data before the assessment (seed Eq. 3-12)",
+    )
+
+    @field_validator("calibration")
+    @classmethod
+    def _check_calibration(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        if value is not None:
+            Calibration.from_dict(value)  # ValueError: a 422 naming what is wrong
+        return value
 
 
 # --------------------------------------------------------------------------- CONTRACT §3

@@ -5,9 +5,10 @@ from a folder of the building's recordings, restricted to the event window:
 the building's CONTRACT §2 document, and per registered device its CONTRACT §1
 metadata and the samples of its stored chunks in seq order (the phone's write
 order, repeated or backwards stamps kept, CONTRACT §1) whose stamps lie in
-the window. Recordings are sorted by device id, as ``read_folder`` sorts by
-stem. A device without data in the window is a failure entry, as an
-unreadable file is.
+the window, calibrated when its registration carried a ``calibration`` (as a
+``<stem>.calibration.json`` beside a folder's pair is). Recordings are sorted
+by device id, as ``read_folder`` sorts by stem. A device without data in the
+window is a failure entry, as an unreadable file is.
 
 :func:`devices_on_probation` names the devices registered on their building and
 floor less than ``probation_s`` before the window opens (RELIABILITY_TESTS E4).
@@ -75,7 +76,17 @@ def load_reading(
         acc_m_s2 = np.concatenate(samples).astype(np.float64)
         time_s.setflags(write=False)
         acc_m_s2.setflags(write=False)
-        recordings.append(io.PhoneRecording(metadata, time_s, acc_m_s2, "contract"))
+        recording = io.PhoneRecording(metadata, time_s, acc_m_s2, "contract")
+        if device.doc.get("calibration") is not None:
+            try:  # checked at registration; a row written otherwise fails here, by name
+                recording = io.with_calibration(
+                    recording, device.doc["calibration"], "calibration of its registration"
+                )
+            except ValueError as exc:
+                failures.append((device.device_id, str(exc)))
+                failed_metadata[device.device_id] = metadata
+                continue
+        recordings.append(recording)
     recordings.sort(key=lambda r: r.device_id)
     return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)), failed_metadata)
 

@@ -12,6 +12,14 @@ from service.store.models import Building, Device
 from service.wire import frame_to_json
 from tests.service.helpers import BUILDING, admin, bearer, device_doc, make_frame, register
 
+CALIBRATION = {
+    "format": "quaketag-calibration",
+    "version": 1,
+    "scale": [[0.02, 0.0, 0.0], [0.0, -0.015, 0.0], [0.0, 0.0, 0.01]],
+    "bias_m_s2": [0.1, -0.2, 0.15],
+}
+"""A ``quaketag calibrate --out`` document (scale and bias only, as one written by hand)."""
+
 
 def post_json(client, path: str, doc: dict):
     """POST with the admin key; NaN and Infinity written as JavaScript literals, as some do."""
@@ -179,6 +187,9 @@ def _chunk_json():
         (device_doc(colour=float("nan")), 422, "invalid_input"),
         (device_doc(**{f"extra_{i}": i for i in range(33)}), 422, "invalid_input"),
         (device_doc(device_id="b17/f1"), 422, "invalid_input"),
+        (device_doc(calibration={"format": "other", "version": 1}), 422, "invalid_input"),
+        (device_doc(calibration=dict(CALIBRATION, scale=[[0.0]])), 422, "invalid_input"),
+        (device_doc(calibration="six positions"), 422, "invalid_input"),
     ],
 )
 def test_invalid_device_is_refused_and_not_stored(client, sessions, doc, status, code):
@@ -195,3 +206,44 @@ def test_unknown_resources_are_404(client):
     r = client.get("/v1/no/such/path")
     assert r.status_code == 404
     assert "detail" in r.json()
+
+
+def test_a_registered_calibration_is_applied_to_the_devices_data(client, sessions):
+    """Seed Eq. 3-12 per axis on what the worker hands the chain; others untouched."""
+    import numpy as np
+
+    from service import wire
+    from service.store.db import session_scope
+    from service.workers.assessment import load_reading
+    from tests.service.helpers import T0_NS
+
+    tokens = register(client, "b17-f2-p01")
+    r = client.post(
+        "/v1/devices", json=device_doc("b17-f1-p01", calibration=CALIBRATION), headers=admin()
+    )
+    assert r.status_code == 201, r.text
+    tokens["b17-f1-p01"] = r.json()["token"]
+    got = client.get("/v1/devices/b17-f1-p01", headers=admin()).json()["metadata"]
+    assert got["calibration"] == CALIBRATION
+    frames = {d: make_frame(d, 0) for d in tokens}
+    for d, frame in frames.items():
+        r = client.post(
+            "/v1/ingest/chunks",
+            content=wire.encode_frames([frame]),
+            headers={**bearer(tokens[d]), "Content-Type": wire.MEDIA_TYPE},
+        )
+        assert r.status_code == 200, r.text
+    with session_scope(sessions) as session:
+        reading = load_reading(session, "b17", T0_NS, T0_NS + 10**10)
+    rec = {x.device_id: x for x in reading.recordings}
+    stored = {d: f.acc_m_s2.astype(np.float64) for d, f in frames.items()}  # stored as float32
+    scale = np.diag(CALIBRATION["scale"])
+    np.testing.assert_allclose(
+        rec["b17-f1-p01"].acc_m_s2,
+        (stored["b17-f1-p01"] - CALIBRATION["bias_m_s2"]) / (1.0 + scale),
+        rtol=0,
+        atol=1e-9,
+    )
+    assert rec["b17-f1-p01"].calibration_source == "calibration of its registration"
+    np.testing.assert_array_equal(rec["b17-f2-p01"].acc_m_s2, stored["b17-f2-p01"])
+    assert rec["b17-f2-p01"].calibration_source is None

@@ -173,3 +173,23 @@ def test_a_refused_replay_says_why(tmp_path, service):
         replay(folder, transport="http", api=f"http://127.0.0.1:{free_port()}", admin_key="k")
     with pytest.raises(ReplayError, match="speed"):
         replay(folder, transport="http", api=service.url, admin_key=ADMIN_KEY, speed="2")
+
+
+def test_a_calibration_beside_a_recording_goes_with_its_registration(tmp_path):
+    from clients.replay import read_recordings
+
+    folder = phone_folder(tmp_path, duration_s=2.0)
+    doc = {
+        "format": "quaketag-calibration",
+        "version": 1,
+        "scale": [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+        "bias_m_s2": [0.1, 0.1, 0.1],
+    }
+    (folder / "b17-f3-p02.calibration.json").write_text(json.dumps(doc))
+    _, recordings, skipped = read_recordings(folder)
+    assert skipped == []
+    by_stem = {r.stem: r for r in recordings}
+    assert by_stem["b17-f3-p02"].doc["calibration"] == doc
+    assert "calibration" not in by_stem["b17-f0-p01"].doc
+    # the data goes as the phone recorded it: the service applies the registered calibration
+    np.testing.assert_array_equal(by_stem["b17-f3-p02"].recording.acc_m_s2[0], [0.01, -0.02, 9.81])
