@@ -667,15 +667,18 @@ def _modal_retime(live: list[_Phone], stage: _Stage, n_floors: int, fs: float, c
     pad = round(MODAL_PAD_S * fs)
     seg = slice(max(0, w.start - pad), min(stage.floor_acc.shape[0], w.stop + pad))
     records = np.nan_to_num(stage.floor_acc[seg][:, good])
-    f1 = integrate.first_mode_hz(stage.floor_acc[w, 0], stage.floor_acc[w, good[-1]], fs)
-    fit = modal_sync.floor_delays(
-        records,
-        fs,
-        good,
-        f1,
-        max_modes=min(8, n_floors - 1),
-        min_explained=params["modal_min_explained"],
-    )
+    try:
+        f1 = integrate.first_mode_hz(stage.floor_acc[w, 0], stage.floor_acc[w, good[-1]], fs)
+        fit = modal_sync.floor_delays(
+            records,
+            fs,
+            good,
+            f1,
+            max_modes=min(8, n_floors - 1),
+            min_explained=params["modal_min_explained"],
+        )
+    except ValueError as exc:  # a shaking window too short to resolve the first mode
+        return {"applied": False, "reason": f"the modal model could not be fitted ({exc})"}
     if fit is None:
         return {"applied": False, "reason": "the modal model could not be fitted"}
     info = {
