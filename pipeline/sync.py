@@ -43,6 +43,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy import fft as sp_fft
 from scipy import signal
 
@@ -1151,14 +1152,20 @@ def _subspace_delays(
         top = np.argsort(eigval)[::-1][:rank]
         return (eigvec[:, top].T @ others) / np.sqrt(np.maximum(eigval[top], 1e-300))[:, None]
 
+    n_seg = n_segments if n_segments >= 2 else 1
+    # first sample of each of the n_seg contiguous segments (each holds length // n_seg or more)
+    seg_starts = -(-np.arange(n_seg) * length // n_seg)
+
     def explained(z: np.ndarray, f: int, lags: np.ndarray) -> np.ndarray:
-        out = np.empty((lags.size, n_segments if n_segments >= 2 else 1, 2))
-        seg = np.minimum((np.arange(length) * out.shape[1]) // length, out.shape[1] - 1)
-        for k, lag in enumerate(lags):
-            s = _shift_int(x[f], int(lag))
-            proj = z.T @ (z @ s)  # projection onto the subspace, then split by segment
-            out[k, :, 0] = np.bincount(seg, weights=s * proj, minlength=out.shape[1])
-            out[k, :, 1] = np.bincount(seg, weights=s * s, minlength=out.shape[1])
+        """(lags, segments, 2): per segment, the energy of x[f] moved by each lag that the
+        subspace ``z`` explains, and its whole energy (all lags at once)."""
+        pad = int(np.max(np.abs(lags)))
+        windows = sliding_window_view(np.pad(x[f], pad), length)
+        s = windows[pad + lags.astype(int)]  # row k: x[f][i + lags[k]], zero outside
+        proj = (s @ z.T) @ z  # each row's projection onto the subspace
+        out = np.empty((lags.size, n_seg, 2))
+        out[:, :, 0] = np.add.reduceat(s * proj, seg_starts, axis=1)
+        out[:, :, 1] = np.add.reduceat(s * s, seg_starts, axis=1)
         return out
 
     for _ in range(n_iter):
