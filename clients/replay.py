@@ -116,7 +116,7 @@ def read_recordings(folder: Path) -> tuple[dict, list[_Recording], list[str]]:
         try:
             recording = io.read_recording(csv, meta, building=building)
             doc = json.loads(meta.read_text(encoding="utf-8"))
-            sidecar = folder / f"{csv.stem}{io.CALIBRATION_SUFFIX}"
+            sidecar = folder / f"{csv.stem}{contract.CALIBRATION_SUFFIX}"
             if sidecar.is_file():  # registered with the device; the data goes as recorded
                 doc["calibration"] = json.loads(sidecar.read_text(encoding="utf-8"))
         except ValueError as exc:

@@ -19,6 +19,10 @@ import numpy as np
 CONTRACT_VERSION = 1
 CSV_HEADER = "time_s,ax_mps2,ay_mps2,az_mps2"
 BUILDING_FILE = "building.json"
+
+CALIBRATION_SUFFIX = ".calibration.json"
+"""A phone's six-position calibration beside its pair, ``<stem>.calibration.json``: a
+quaketag extension outside contract v1 (:mod:`pipeline.io` reads it)."""
 ID_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 
 MIN_RECORDING_S = 20.0
@@ -192,7 +196,7 @@ def validate_folder(folder: str | Path) -> ValidationReport:
     """Validate a recording folder: ``building.json`` plus ``<stem>.csv``/``<stem>.json`` pairs.
 
     Subfolders (e.g. a simulator's ``truth/``) are not part of the contract and
-    are ignored.
+    are ignored; calibration sidecars (``CALIBRATION_SUFFIX``) are warnings.
     """
     folder = Path(folder)
     report = ValidationReport()
@@ -208,7 +212,17 @@ def validate_folder(folder: str | Path) -> ValidationReport:
             n_stories = len(building["story_heights_m"])
             building_id = building["building_id"]
     csv_stems = {p.stem for p in folder.glob("*.csv")}
-    json_stems = {p.stem for p in folder.glob("*.json")} - {Path(BUILDING_FILE).stem}
+    sidecars = sorted(p.name for p in folder.glob(f"*{CALIBRATION_SUFFIX}"))
+    json_stems = {
+        p.stem for p in folder.glob("*.json") if not p.name.endswith(CALIBRATION_SUFFIX)
+    } - {Path(BUILDING_FILE).stem}
+    for name in sidecars:
+        stem = name[: -len(CALIBRATION_SUFFIX)]
+        report.warnings.append(
+            f"{name}: a calibration sidecar (outside contract v1; `quaketag assess` applies it)"
+            if stem in csv_stems
+            else f"{name}: a calibration sidecar without {stem}.csv; ignored"
+        )
     for stem in sorted(json_stems - csv_stems):
         report.problems.append(f"{stem}.json has no {stem}.csv beside it")
     for stem in sorted(csv_stems - json_stems):

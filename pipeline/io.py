@@ -443,10 +443,6 @@ class FolderReading:
         return out
 
 
-CALIBRATION_SUFFIX = ".calibration.json"
-"""A phone's six-position calibration beside its pair: ``<stem>.calibration.json``."""
-
-
 def with_calibration(recording: PhoneRecording, doc: object, source: str) -> PhoneRecording:
     """``recording`` with the calibration document ``doc`` (parsed JSON, as ``quaketag
     calibrate`` writes it) applied, seed Eq. 3-12 per axis; ``source`` names where it came
@@ -493,7 +489,7 @@ def read_folder(folder: str | Path) -> FolderReading:
     json_stems = {
         p.stem
         for p in folder.glob("*.json")
-        if p.is_file() and not p.name.endswith(CALIBRATION_SUFFIX)
+        if p.is_file() and not p.name.endswith(contract.CALIBRATION_SUFFIX)
     } - {building_stem}
     failures: list[tuple[str, str]] = []
     failed_metadata: dict[str, PhoneMetadata] = {}
@@ -521,7 +517,7 @@ def read_folder(folder: str | Path) -> FolderReading:
             recording = read_recording(
                 folder / f"{stem}.csv", folder / f"{stem}.json", building=building
             )
-            calibration = folder / f"{stem}{CALIBRATION_SUFFIX}"
+            calibration = folder / f"{stem}{contract.CALIBRATION_SUFFIX}"
             if calibration.is_file():
                 recording = calibrated(recording, calibration)
         except ValueError as exc:

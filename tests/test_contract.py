@@ -42,6 +42,19 @@ def test_valid_folder_passes(tmp_path):
     assert report.ok, report.problems
 
 
+def test_calibration_sidecars_are_warnings_not_problems(tmp_path):
+    folder = write_folder(tmp_path)
+    (folder / "b17-f1-p01.calibration.json").write_text("{}")
+    (folder / "b17-f7-p01.calibration.json").write_text("{}")
+    report = contract.validate_folder(folder)
+    assert report.ok, report.problems
+    assert any(
+        w.startswith("b17-f1-p01.calibration.json: a calibration sidecar (")
+        for w in report.warnings
+    )
+    assert any("without b17-f7-p01.csv; ignored" in w for w in report.warnings)
+
+
 @pytest.mark.parametrize(
     ("overrides", "needle"),
     [
