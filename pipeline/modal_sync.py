@@ -126,6 +126,8 @@ def floor_delays(
     inside = (freq >= 0.1) & (freq <= top)
     if inside.sum() < 4 * (max_modes + 3):
         return None
+    if not (np.any(spectra[inside, 0]) and np.any(spectra[inside, 1:])):
+        return None  # a silent ground floor (no input) or silent floors (nothing to fit)
     model = _Model(freq[inside], spectra[inside, 0], spectra[inside, 1:].T, max_delay_s)
     poles = [(f1_hz, DAMPING_START)]
     fit = model.fit(poles, np.zeros(model.n_floors))

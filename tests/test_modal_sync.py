@@ -80,6 +80,15 @@ def test_bad_input_is_named(acc, floors, f1, match):
         modal_sync.floor_delays(acc, FS, floors, f1)
 
 
+def test_silent_records_give_none():
+    rng = np.random.default_rng(1)
+    moving = rng.normal(size=(4000, 3))
+    assert modal_sync.floor_delays(np.zeros((4000, 3)), FS, [0, 1, 2], 1.0) is None
+    silent_ground = moving.copy()
+    silent_ground[:, 0] = 0.0
+    assert modal_sync.floor_delays(silent_ground, FS, [0, 1, 2], 1.0) is None
+
+
 def test_a_record_too_short_for_the_band_gives_none():
     rng = np.random.default_rng(0)
     assert modal_sync.floor_delays(rng.normal(size=(100, 3)), FS, [0, 1, 2], 1.0) is None
