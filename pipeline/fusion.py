@@ -11,8 +11,9 @@ All floors run in one filterpy ``KalmanFilter`` with a diagonal state (one
 acceleration per floor; floors do not interact through F, Q or R, so this is
 exactly the seed's per-floor filter, just batched). At each instant only the
 phones whose sample is usable (sticking, not missing) are measurements: the
-filter updates with that subset of H and R and, where a floor has none,
-only predicts, so its variance grows and says so.
+filter updates with them (as their per-floor inverse-variance mean, which is the
+same update) and, where a floor has none, only predicts, so its variance grows
+and says so.
 
 A forward filter lags the signal (the seed notes the lag that a small Q
 brings, §5.2.5); an offline assessment can do better, so the forward pass is
@@ -97,18 +98,25 @@ def fuse_floors(
     kf.Q = np.eye(n_floors) * process_noise_m2_s4  # process noise (Eq. 5-3)
     kf.P = np.eye(n_floors) * UNKNOWN_INITIAL_VARIANCE_M2_S4  # state covariance
     kf.x = np.zeros((n_floors, 1))
-    h_full = np.zeros((n_phones, n_floors))
-    h_full[np.arange(n_phones), floors] = 1.0  # each phone sees its own floor (Eq. 5-4)
-    r_diag = noise_var
+    # Each phone sees its own floor (Eq. 5-4) with its own variance in a diagonal R. Such
+    # measurements of one floor update the filter exactly as their inverse-variance mean
+    # does, with variance 1 / sum(1 / r) (a sufficient statistic): one measurement per floor
+    # observed at that instant instead of one per phone, the same posterior, a smaller S.
+    on_floor = np.zeros((n_phones, n_floors))
+    on_floor[np.arange(n_phones), floors] = 1.0
+    weight = np.where(usable, 1.0 / noise_var, 0.0)
+    precision = weight @ on_floor  # (n_samples, n_floors): sum of 1/r of usable phones
+    weighted = (weight * np.where(usable, acc, 0.0)) @ on_floor
+    eye = np.eye(n_floors)
 
     xs = np.empty((n_samples, n_floors, 1))
     ps = np.empty((n_samples, n_floors, n_floors))
-    clean = np.where(usable, acc, 0.0)
     for k in range(n_samples):
         kf.predict()
-        idx = np.flatnonzero(usable[k])
-        if idx.size:
-            kf.update(clean[k, idx, None], R=np.diag(r_diag[idx]), H=h_full[idx])
+        seen = np.flatnonzero(precision[k])
+        if seen.size:
+            z = weighted[k, seen] / precision[k, seen]
+            kf.update(z[:, None], R=np.diag(1.0 / precision[k, seen]), H=eye[seen])
         xs[k] = kf.x
         ps[k] = kf.P
     if smooth:
