@@ -1306,12 +1306,27 @@ def _with_restoration_error(band, peak, restored, yellow_limit, cfg):
 
 
 def _shift(x: np.ndarray, samples: float) -> np.ndarray:
-    """x moved later by ``samples`` (fractional), NaN-propagating linear interpolation."""
-    k = np.arange(x.size) - samples
-    lo = np.clip(np.floor(k).astype(int), 0, x.size - 1)
-    hi = np.clip(lo + 1, 0, x.size - 1)
-    frac = k - np.floor(k)
-    return (1 - frac) * x[lo] + frac * x[hi]
+    """x moved later by ``samples`` (fractional), NaN-propagating linear interpolation.
+
+    ``out[i] = (1 - f) x[lo] + f x[hi]`` with ``lo = clip(i + m)``, ``hi = clip(lo + 1)``,
+    ``m = floor(-samples)`` and ``f = -samples - m`` the same for every sample: built from
+    slices (the band's bootstrap shifts a thousand records per building).
+    """
+    n = x.size
+    m = math.floor(-samples)
+    frac = -samples - m
+    if n < 2 or abs(m) >= n - 1:
+        k = np.clip(np.arange(n) + m, 0, n - 1)
+        return (1 - frac) * x[k] + frac * x[np.minimum(k + 1, n - 1)]
+    lo = np.empty_like(x, dtype=float)
+    hi = np.empty_like(lo)
+    if m >= 0:
+        lo[: n - m], lo[n - m :] = x[m:], x[-1]
+        hi[: n - m - 1], hi[n - m - 1 :] = x[m + 1 :], x[-1]
+    else:
+        lo[:-m], lo[-m:] = x[0], x[: n + m]
+        hi[:-m], hi[-m:] = x[1], x[1 : n + m + 1]
+    return (1 - frac) * lo + frac * hi
 
 
 def _shift_mask(m: np.ndarray, samples: float) -> np.ndarray:

@@ -60,8 +60,12 @@ JACKKNIFE_BLOCKS = 8
 """Contiguous frequency blocks left out one at a time for each delay's sd."""
 
 MAX_EVALUATIONS = 200
-"""Residual evaluations per fit (``least_squares``' ``max_nfev``); a fit that needs more
-(a yielding building, whose motion the linear model does not hold) is refused."""
+"""Residual evaluations of the first fit (``least_squares``' ``max_nfev``); a fit that needs
+more (a yielding building, whose motion the linear model does not hold) is refused."""
+
+MAX_EVALUATIONS_ADDED = 100
+"""The same for a fit with one more mode, which starts from the last fit: on the bench's
+linear buildings those took 7-60 evaluations, on yielding ones up to several hundred."""
 
 DAMPING_START = 0.05
 """Damping ratio a new mode starts from (the Rayleigh 5 % of a code-designed frame)."""
@@ -130,14 +134,16 @@ def floor_delays(
         return None  # a silent ground floor (no input) or silent floors (nothing to fit)
     model = _Model(freq[inside], spectra[inside, 0], spectra[inside, 1:].T, max_delay_s)
     poles = [(f1_hz, DAMPING_START)]
-    fit = model.fit(poles, np.zeros(model.n_floors))
+    fit = model.fit(poles, np.zeros(model.n_floors), MAX_EVALUATIONS)
     if fit is None:
         return None
     while len(fit.poles) < max_modes:
         candidate = model.worst_frequency(fit, 0.6 * f1_hz)
         if candidate is None:
             break
-        trial = model.fit([*fit.poles, (candidate, DAMPING_START)], fit.delay_s)
+        trial = model.fit(
+            [*fit.poles, (candidate, DAMPING_START)], fit.delay_s, MAX_EVALUATIONS_ADDED
+        )
         if trial is None or trial.explained < fit.explained + MIN_GAIN or _merged(trial.poles):
             break
         gain = trial.explained - fit.explained
@@ -211,7 +217,7 @@ class _Model:
         q, _ = np.linalg.qr(a)
         return yr - (yr @ q) @ q.T
 
-    def fit(self, poles, delay0) -> _Fit | None:
+    def fit(self, poles, delay0, max_evaluations) -> _Fit | None:
         k = len(poles)
 
         def unpack(p):
@@ -237,12 +243,12 @@ class _Model:
                 p0,
                 bounds=(lo, hi),
                 x_scale="jac",
-                max_nfev=MAX_EVALUATIONS,
+                max_nfev=max_evaluations,
                 jac_sparsity=sparsity,
             )
         except (ValueError, np.linalg.LinAlgError):
             return None
-        if sol.status <= 0:  # failed, or stopped at MAX_EVALUATIONS
+        if sol.status <= 0:  # failed, or stopped at max_evaluations
             return None
         pl, tau = unpack(sol.x)
         r = sol.fun.reshape(self.n_floors, 2, -1)
