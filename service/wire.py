@@ -85,6 +85,7 @@ __all__ = [
     "decode_frames",
     "decode_json_chunks",
     "decode_json_noise",
+    "decode_many",
     "decode_payload",
     "encode_frame",
     "encode_frames",
@@ -372,6 +373,128 @@ def decode_frame(buf: bytes, *, max_samples: int = HARD_MAX_SAMPLES_PER_FRAME) -
             f"{len(buf) - end} bytes after the frame's end", code="trailing_bytes"
         )
     return frame
+
+
+_HEADER_DTYPE = np.dtype(
+    [
+        ("magic", "S4"),
+        ("version", "u1"),
+        ("kind", "u1"),
+        ("reserved", "<u2"),
+        ("seq", "<u8"),
+        ("n", "<u4"),
+        ("id_len", "<u2"),
+    ]
+)
+""":data:`HEADER` as a numpy record (22 bytes, no padding): the headers of many frames at once."""
+
+_DEVICE_IDS_KEPT = 100_000
+"""Decoded device ids :func:`decode_many` keeps (a phone's id repeats in every chunk)."""
+
+_device_ids: dict[bytes, str] = {}
+
+_ROWS_PER_BLOCK = 256
+"""Buffers :func:`decode_many` decodes as one array."""
+
+
+def decode_many(
+    bufs: Sequence[bytes], *, max_samples: int = HARD_MAX_SAMPLES_PER_FRAME
+) -> list[Frame | WireError]:
+    """:func:`decode_frame` of each buffer (zenoh payloads received together): its frame,
+    or the error it would raise, in order.
+
+    The same frames and the same errors as one :func:`decode_frame` per buffer, for a
+    third of the time a 1-s chunk: the buffers of one length are decoded as the rows of
+    one array (headers as a record array, every frame's stamps and samples checked in
+    one numpy call), and each frame then costs only the copy of its payload out of the
+    message and the two views over it. A buffer that fails any check, or whose layout
+    differs from most of its length's (another ``id_len``), goes through :func:`decode_frame`,
+    whose exception is its result.
+    """
+    out: list[Frame | WireError | None] = [None] * len(bufs)
+    by_length: dict[int, list[int]] = {}
+    for i, buf in enumerate(bufs):
+        by_length.setdefault(len(buf), []).append(i)
+    for length, rows in by_length.items():
+        if length > HEADER.size:
+            _decode_rows(bufs, rows, length, max_samples, out)
+    for i, frame in enumerate(out):
+        if frame is None:  # refused above, or another layout: the one-frame decoder says why
+            try:
+                out[i] = decode_frame(bufs[i], max_samples=max_samples)
+            except WireError as exc:  # WireFormatError included
+                out[i] = exc
+    return out  # type: ignore[return-value]  # every slot is filled above
+
+
+def _decode_rows(
+    bufs: Sequence[bytes],
+    rows: list[int],
+    length: int,
+    max_samples: int,
+    out: list[Frame | WireError | None],
+) -> None:
+    """:func:`decode_many` of ``bufs[rows]``, all ``length`` bytes long: fills ``out`` with
+    the frames of those that pass every check of :func:`_decode_at` and :func:`_check_values`
+    and have the most common ``id_len`` of their block; leaves the others ``None``.
+
+    Blocks of :data:`_ROWS_PER_BLOCK` rows keep the temporaries in the cache and under the
+    allocator's mmap threshold (a block of 1-s chunks is about 1 MiB)."""
+    for first in range(0, len(rows), _ROWS_PER_BLOCK):
+        block = rows[first : first + _ROWS_PER_BLOCK]
+        joined = b"".join([bufs[i] for i in block])
+        table = np.frombuffer(joined, dtype=np.uint8).reshape(len(block), length)
+        head = table[:, : HEADER.size].view(_HEADER_DTYPE)[:, 0]
+        lengths, counts = np.unique(head["id_len"], return_counts=True)
+        id_len = int(lengths[np.argmax(counts)])  # the phones' layout, whatever a few hold
+        n = (length - HEADER.size - id_len) // SAMPLE_BYTES
+        if not 1 <= n <= max_samples or HEADER.size + id_len + n * SAMPLE_BYTES != length:
+            continue
+        start = HEADER.size + id_len
+        # views (the last axis contiguous, the rows maybe unaligned): no copy of the block
+        stamps = table[:, start : start + 8 * n].view(_STAMP_DTYPE)
+        ok = (
+            (head["magic"] == MAGIC)
+            & (head["version"] == VERSION)
+            & (head["reserved"] == 0)
+            & np.isin(head["kind"], list(_KINDS))
+            & (head["id_len"] == id_len)
+            & (head["n"] == n)  # else trailing bytes, or too few
+            & (head["seq"] <= MAX_SEQ)
+            & np.isfinite(table[:, start + 8 * n :].view(_SAMPLE_DTYPE)).all(axis=1)
+        )
+        if n > 1:
+            ok &= (stamps[:, 1:] > stamps[:, :-1]).all(axis=1)
+        firsts, lasts = stamps[:, 0].tolist(), stamps[:, -1].tolist()
+        kinds, seqs = head["kind"].tolist(), head["seq"].tolist()
+        for row in np.flatnonzero(ok).tolist():
+            offset = row * length
+            raw_id = joined[offset + HEADER.size : offset + start]
+            device_id = _device_ids.get(raw_id)
+            if device_id is None:
+                try:
+                    device_id = raw_id.decode("utf-8")
+                    _check_device_id(device_id)
+                except (UnicodeDecodeError, WireError):
+                    continue  # decode_frame names it
+                if len(_device_ids) >= _DEVICE_IDS_KEPT:
+                    _device_ids.clear()
+                _device_ids[raw_id] = device_id
+            payload = joined[offset + start : offset + length]
+            frame = object.__new__(Frame)
+            # as Frame._of_payload builds it, the checks done above for the block at once
+            frame.__dict__.update(
+                kind=_KINDS[kinds[row]],
+                device_id=device_id,
+                seq=seqs[row],
+                time_ns=np.frombuffer(payload, dtype=_STAMP_DTYPE, count=n),
+                acc_m_s2=np.frombuffer(payload, dtype=_SAMPLE_DTYPE, offset=8 * n).reshape(n, 3),
+                n=n,
+                t_first_ns=firsts[row],
+                t_last_ns=lasts[row],
+                _payload=payload,
+            )
+            out[block[row]] = frame
 
 
 def decode_frames(

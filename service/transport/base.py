@@ -257,8 +257,13 @@ class Ingestor:
         """:meth:`handle_many`'s first half: every check of every message, nothing stored.
 
         A refused message's outcome is final (counted, remembered, logged); the others
-        wait in the batch for :meth:`store_checked`. The chunks' payload hashes are
-        computed here, so that the thread that commits has less to do.
+        wait in the batch for :meth:`store_checked`. Each message gets the checks, in the
+        order, and the outcome it would get alone: size, key, token and rate per message
+        (:meth:`_admit`), then the frames of all that passed decoded together
+        (:func:`service.wire.decode_many`; ``python -m bench.ingest_stages`` measures what
+        that saves), then kind, device and stamps
+        (:meth:`_check_frame`); refusals are recorded in the order received. The chunks'
+        payload hashes are computed here, so that the thread that commits has less to do.
         """
         batch = CheckedBatch([IngestOutcome(key=str(key), kind="?") for key, _, _ in messages])
         for kept in (self._devices, self._keys):
@@ -272,17 +277,43 @@ class Ingestor:
         except OperationalError as exc:
             self._unavailable(batch, exc)
             return batch
-        for outcome, (key, payload, token) in zip(batch.outcomes, messages, strict=True):
+        refused: dict[int, ServiceError] = {}
+        admitted: dict[FrameKind, list[tuple[int, repository.TokenDevice, bytes]]] = {
+            FrameKind.CHUNK: [],
+            FrameKind.NOISE: [],
+        }
+        for i, (outcome, (key, payload, token)) in enumerate(
+            zip(batch.outcomes, messages, strict=True)
+        ):
             try:
-                device, frame = self._check(outcome, str(key), payload, token, devices)
+                device, kind = self._admit(outcome, str(key), payload, token, devices)
             except (ServiceError, ValueError) as exc:
-                self._fail(outcome, _refusal(exc))
+                refused[i] = _refusal(exc)
                 continue
-            if frame.kind is FrameKind.CHUNK:
-                frame.payload_sha256()
-                batch.chunks.append((outcome, device, frame))
-            else:
-                batch.noise.append((outcome, device, frame))
+            admitted[kind].append((i, device, payload))
+        limits = {
+            FrameKind.CHUNK: self.settings.max_samples_per_chunk,
+            FrameKind.NOISE: self.settings.max_noise_samples,
+        }
+        now_ns = self.now_ns()
+        for kind, group in admitted.items():
+            decoded = wire.decode_many([p for _, _, p in group], max_samples=limits[kind])
+            for (i, device, _), frame in zip(group, decoded, strict=True):
+                outcome = batch.outcomes[i]
+                try:
+                    if isinstance(frame, WireError):
+                        raise frame
+                    self._check_frame(outcome, kind, device, frame, now_ns)
+                except (ServiceError, ValueError) as exc:
+                    refused[i] = _refusal(exc)
+                    continue
+                if kind is FrameKind.CHUNK:
+                    frame.payload_sha256()
+                    batch.chunks.append((outcome, device, frame))
+                else:
+                    batch.noise.append((outcome, device, frame))
+        for i in sorted(refused):  # in the order received, as one message at a time would
+            self._fail(batch.outcomes[i], refused[i])
         return batch
 
     def store_checked(self, batch: CheckedBatch) -> list[IngestOutcome]:
@@ -321,15 +352,16 @@ class Ingestor:
             if outcome.error is None and not settled and id(outcome) not in batch.settled:
                 self._fail(outcome, down)
 
-    def _check(
+    def _admit(
         self,
         outcome: IngestOutcome,
         key: str,
         payload: bytes,
         token: str | None,
         devices: dict[str, repository.TokenDevice],
-    ) -> tuple[repository.TokenDevice, Frame]:
-        """Every check of one message, in order: size, key, token, frame, stamps."""
+    ) -> tuple[repository.TokenDevice, FrameKind]:
+        """The checks of one message before its frame is decoded, in order: size, key,
+        token, rate; the token's device and the kind of frame the key takes."""
         limit = self.settings.max_request_bytes
         if len(payload) > limit:
             raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {limit} bytes")
@@ -341,11 +373,6 @@ class Ingestor:
         if where.what not in KINDS:
             raise BadRequest(f"key {key!r}: data goes to .../chunk or .../noise", code="bad_key")
         kind = KINDS[where.what]
-        max_samples = (
-            self.settings.max_samples_per_chunk
-            if kind is FrameKind.CHUNK
-            else self.settings.max_noise_samples
-        )
         device = self._authorise(where, token, devices.get(token) if token else None)
         if kind is FrameKind.CHUNK and self.limiter is not None:
             wait_s = self.limiter.take(device.token_hash)
@@ -356,11 +383,22 @@ class Ingestor:
                     "refused, send it again later",
                     retry_after_s=self.limiter.retry_after_header(wait_s),
                 )
-        frame = wire.decode_frame(payload, max_samples=max_samples)
+        return device, kind
+
+    def _check_frame(
+        self,
+        outcome: IngestOutcome,
+        kind: FrameKind,
+        device: repository.TokenDevice,
+        frame: Frame,
+        now_ns: int,
+    ) -> None:
+        """The checks of a decoded frame, in order: its kind is the key's, it names the
+        token's device, its stamps are in range (``now_ns``: the server's clock)."""
         outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
         if frame.kind is not kind:
             raise WireError(
-                f"a {frame.kind.name.lower()} frame was published on a {where.what} key",
+                f"a {frame.kind.name.lower()} frame was published on a {outcome.kind} key",
                 code="bad_kind",
             )
         if frame.device_id != device.device_id:
@@ -371,11 +409,10 @@ class Ingestor:
             )
         wire.check_stamp_range(
             [frame],
-            now_ns=self.now_ns(),
+            now_ns=now_ns,
             max_future_skew_s=self.settings.max_future_skew_s,
             max_past_age_s=self.settings.max_past_age_s,
         )
-        return device, frame
 
     def _store(
         self,
