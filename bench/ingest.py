@@ -36,7 +36,10 @@ For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
 
 The last line printed is
 ``ingest transport=<t> phones=<N> chunks=<sent> stored=<stored> lost=<sent-stored>
-chunks_per_s=<x> raw_chunks_per_s=<y> ratio=<x/y>``. Each run is merged into
+chunks_per_s=<x> raw_chunks_per_s=<y> ratio=<x/y>``. With ``--repeat K`` the whole run is
+made K times and the one of the median ratio is kept, with every run's rates beside it
+(the table shows the ratios' range): on this 2-core machine one run's rate moves by a third
+from the next. Each run is merged into
 bench/results/ingest.json under its label, and bench/results/ingest.md is rewritten from it.
 
 Run: ``.venv/bin/python -m bench.ingest --phones 1000 --seconds 10 --transport zenoh``.
@@ -564,7 +567,7 @@ def run(args: argparse.Namespace) -> dict:
     }
     build_s = time.perf_counter() - t_build
     sent = args.phones * args.seconds
-    with tempfile.TemporaryDirectory(prefix="bench-ingest-") as tmp, _database(args, tmp) as url:
+    with tempfile.TemporaryDirectory(prefix="bench-ingest-") as tmp, store_url(args, tmp) as url:
         with serve(url, Path(tmp), env, args.serve) as svc:
             t_reg = time.perf_counter()
             tokens = register(svc["api"], admin_key, phones)
@@ -675,7 +678,7 @@ def run(args: argparse.Namespace) -> dict:
 
 
 @contextmanager
-def _database(args: argparse.Namespace, tmp: str) -> Iterator[str]:
+def store_url(args: argparse.Namespace, tmp: str) -> Iterator[str]:
     if not args.database_url:
         yield f"sqlite:///{tmp}/quaketag.db"
     elif args.database_url.startswith("postgresql"):
@@ -703,6 +706,15 @@ def describe_machine() -> dict:
 
 
 # ----------------------------------------------------------------------------- report
+
+
+def _spread(run: dict) -> str:
+    """`` (0.12-0.18 over 5 runs)`` for a run saved as the median of several, else nothing."""
+    repeats = run.get("repeats", [])
+    if len(repeats) < 2:
+        return ""
+    ratios = [r["ratio"] for r in repeats]
+    return f" ({min(ratios):.2f}-{max(ratios):.2f} over {len(ratios)} runs)"
 
 
 def _measured(run: dict, key: str) -> str:
@@ -750,7 +762,7 @@ def markdown(runs: dict[str, dict]) -> str:
         lines.append(
             f"| {key} | {r['phones']} x {r['seconds']} | "
             f"{r['sent']} | {r['stored']} | {r['lost']} | **{r['chunks_per_s']:.0f}** | "
-            f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f} | {verdict(r)} | "
+            f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f}{_spread(r)} | {verdict(r)} | "
             f"{_measured(r, 'end_to_end_chunks_per_s')} | "
             f"{_measured(r, 'serve_cpu_us_per_chunk')} | "
             f"{start:.0f} -> {end:.0f} ({peak:.0f}) | {r['rss_mib_per_1000_phones']:.1f} |"
@@ -826,9 +838,11 @@ TARGETS = {"zenoh": (10_000.0, 0.25), "http": (5_000.0, None)}
 
 
 def verdict(run_doc: dict) -> str:
-    """``met`` or ``missed`` and what the issue asks of this transport."""
+    """``met`` or ``missed`` and what the issue asks of this transport (no run of a
+    ``--repeat`` may have lost a chunk)."""
     rate, ratio = TARGETS[run_doc["transport"]]
-    ok = run_doc["lost"] == 0 and run_doc["chunks_per_s"] >= rate
+    lost = max([run_doc["lost"], *(r["lost"] for r in run_doc.get("repeats", []))])
+    ok = lost == 0 and run_doc["chunks_per_s"] >= rate
     ok = ok and (ratio is None or run_doc["ratio"] >= ratio)
     want = f">= {rate:,.0f}/s" + ("" if ratio is None else f", ratio >= {ratio}") + ", lost 0"
     return f"{'met' if ok else 'missed'} ({want})"
@@ -850,19 +864,46 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="serve: workers included (default); api: ingest and store only, no workers; "
         "api+worker: the scale-out topology, quaketag api and one quaketag worker process",
     )
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="runs in a row (each with its own serve, store and baseline); the run of the "
+        "median ratio is saved and printed, with every run's rates beside it",
+    )
     ap.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
     ap.add_argument("--no-save", action="store_true", help="print only; write no results")
     args = ap.parse_args(argv)
     if args.seconds < 1 or args.seconds > 100:
         ap.error(f"--seconds must be 1..100 (one HTTP request per phone), got {args.seconds}")
-    if args.phones < 1 or args.rss_group < 1 or args.http_clients < 1:
-        ap.error("--phones, --rss-group and --http-clients must be >= 1")
+    if args.phones < 1 or args.rss_group < 1 or args.http_clients < 1 or args.repeat < 1:
+        ap.error("--phones, --rss-group, --http-clients and --repeat must be >= 1")
     return args
+
+
+def median_run(docs: Sequence[dict]) -> dict:
+    """The run of the median ratio (the lower middle of an even count), with
+    ``repeats``: every run's chunks/s, raw chunks/s, ratio and loss, in the order run.
+
+    This machine's rates move by a third from one run to the next (the sender and the
+    serve share 2 cores with whatever else runs, the disk flushes when it will): one run
+    is a sample, the middle of a few is the figure to quote."""
+    ordered = sorted(docs, key=lambda d: d["ratio"])
+    chosen = dict(ordered[(len(ordered) - 1) // 2])
+    chosen["repeats"] = [
+        {k: d[k] for k in ("chunks_per_s", "raw_chunks_per_s", "ratio", "lost")} for d in docs
+    ]
+    return chosen
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    doc = run(args)
+    docs = []
+    for i in range(args.repeat):
+        docs.append(run(args))
+        if args.repeat > 1:
+            print(f"run {i + 1}/{args.repeat}: {docs[-1]['last_line']}", flush=True)
+    doc = median_run(docs)
     if not args.no_save:
         save_run(args.out_dir, "ingest", doc, markdown)
     print(json.dumps({k: doc[k] for k in ("rss_kib_steps", "rss_kib_end")}))

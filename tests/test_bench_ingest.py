@@ -108,3 +108,26 @@ def test_the_scale_out_topology_runs_an_api_and_a_worker_on_one_store(tmp_path, 
     assert len(run["serve_cpu_s_by_process"]) == 2
     assert sum(run["serve_cpu_s_by_process"]) == pytest.approx(run["serve_cpu_s_to_idle"], abs=0.02)
     assert " & python -m service.cli worker --database-url sqlite:///" in run["serve_command"]
+
+
+def test_repeated_runs_keep_the_median_ratio_and_any_loss_fails_the_target():
+    def doc(rate, raw, lost=0):
+        return {
+            "transport": "zenoh",
+            "chunks_per_s": rate,
+            "raw_chunks_per_s": raw,
+            "ratio": rate / raw,
+            "lost": lost,
+        }
+
+    runs = [doc(12_000, 100_000), doc(30_000, 100_000), doc(26_000, 100_000, lost=3)]
+    chosen = ingest.median_run(runs)
+    assert chosen["chunks_per_s"] == 26_000  # ratios 0.12, 0.30, 0.26: the middle one
+    assert [r["ratio"] for r in chosen["repeats"]] == [0.12, 0.30, 0.26]  # in the order run
+    assert ingest._spread(chosen) == " (0.12-0.30 over 3 runs)"
+    assert ingest.verdict(chosen).startswith("missed")  # its own run lost 3
+    chosen = ingest.median_run([doc(26_000, 100_000), doc(27_000, 100_000, lost=1)])
+    assert chosen["chunks_per_s"] == 26_000 and chosen["lost"] == 0  # the lower middle
+    assert ingest.verdict(chosen).startswith("missed")  # the other run lost one
+    assert ingest.verdict(ingest.median_run([doc(26_000, 100_000)])).startswith("met")
+    assert ingest._spread(ingest.median_run([doc(26_000, 100_000)])) == ""
