@@ -807,10 +807,26 @@ def markdown(runs: dict[str, dict]) -> str:
         "(`-api+worker`) the worker instead reads the stored chunks back every poll (a "
         "query for the keys received in the last 10 s, then the new ones' payloads in one "
         "driver query, `service.store.repository.chunk_frames`) and decodes them again, "
-        "which the one-process serve hands over in memory. The bench's sender shares the "
-        "2 cores with the serve (its own CPU is `bench_cpu_s_to_commit` in the JSON, about "
-        "46 us a chunk over zenoh), and the 1-min load average (below) says how many other "
-        "processes did too.",
+        "which the one-process serve hands over in memory. `python -m bench.ingest_stages` "
+        "measures the zenoh stages alone, in one quiet process (`ingest_stages.md`).",
+        "",
+        "Why the ratio stays near 0.15 (2026-12-15, zenoh 1000 x 60 on `quaketag api`): the "
+        "machine, not the GIL, is the limit. `vmstat 1` while sending: 88-92 % of both cores "
+        "busy (62 % user, 26 % system); `py-spy --gil`: the GIL held in about 40 % of the "
+        "samples; the checking thread waited for samples a third of the time and the "
+        "committing thread for batches a fifth. `perf record -a -g` over 2.5 s: of all CPU, "
+        "the kernel on behalf of the Python processes 30 % (zeroing fresh pages 11 %, most "
+        "of it in the sender; copying SQLite's writes into the page cache 9 %: the WAL and "
+        "its checkpoint write each chunk twice, about 195 MB/s for 74 MB/s of chunks), "
+        "libpython 19 %, libc 7 %, zenoh's threads 8 %, SQLite 4 %, SHA-256 2 %. The sender "
+        "needs about 21 us of CPU a chunk against the serve (`bench_cpu_s_to_commit`) and "
+        "8-14 alone (two runs of the bare baseline), which is what that baseline measures: "
+        "at the issue's ratio (30,000/s against 120,000) the serve would have about 45 us "
+        "of the two cores a chunk, kernel included, and it "
+        "uses 57 (`api`) to 79 (`serve`). Tried and left out, no difference within the "
+        "runs' spread: zenoh's shared-memory transport off (on by default for messages over "
+        "3 kB between peers of one host; 4 alternating pairs of runs) and a collector "
+        "threshold of 20,000 (3 pairs).",
         "",
         "RSS of the serve process (VmRSS MiB) as phone groups finish sending:",
         "",

@@ -18,8 +18,9 @@ the stages apart, with nothing else running in the process:
 
 ``--phones`` phones (10 floors, 50 to a building) send ``--seconds`` chunks of 200
 samples each (:func:`bench.ingest.chunks_of`), in seq order as a zenoh batch holds them.
-Each figure is the best of ``--repeat`` passes (1-3 on the stages that store: every pass
-needs new seqs), per chunk.
+Each figure is the best of ``--repeat`` passes (``--store-passes`` on the stage that
+stores: every pass needs new seqs), per chunk. The inputs are moved out of the garbage
+collector's generations first, as the serve does with what its start-up built.
 
 Run: ``.venv/bin/python -m bench.ingest_stages``; results are merged into
 bench/results/ingest_stages.json under the database's name and ingest_stages.md is
@@ -29,6 +30,7 @@ rewritten.
 from __future__ import annotations
 
 import argparse
+import gc
 import tempfile
 import time
 from collections.abc import Callable
@@ -101,6 +103,11 @@ def run(args: argparse.Namespace) -> dict:
             )
         n = args.phones * args.seconds
         payloads = [m[1] for part in passes[0] for m in part]
+        del frames
+        # as `quaketag serve` freezes what start-up built (service.serve): the inputs held
+        # here would otherwise be rescanned by every full collection the stages set off
+        gc.collect()
+        gc.freeze()
         ingestor = Ingestor(sessions, Settings())
         result = {
             "decode_frame": _best_us(
