@@ -424,6 +424,8 @@ def decode_many(
                 out[i] = decode_frame(bufs[i], max_samples=max_samples)
             except WireError as exc:  # WireFormatError included
                 out[i] = exc
+            except ValueError as exc:  # not one of ours: a broken frame all the same
+                out[i] = WireError(str(exc))
     return out  # type: ignore[return-value]  # every slot is filled above
 
 

@@ -114,3 +114,17 @@ def test_empty_and_tiny_buffers(bufs):
     assert len(got) == len(bufs)
     for buf, frame in zip(bufs, got, strict=True):
         assert_same(frame, reference(buf, wire.HARD_MAX_SAMPLES_PER_FRAME))
+
+
+def test_an_unexpected_value_error_refuses_its_buffer_only(monkeypatch):
+    """decode_frame promises WireErrors; any other ValueError still refuses just that buffer."""
+    good = wire.encode_frame(good_frame("b17-f2-p03", 0))
+    odd = b"\0" * 40  # another length: decoded alone
+
+    def decode_frame(buf, *, max_samples):
+        raise ValueError("numpy said no")
+
+    monkeypatch.setattr(wire, "decode_frame", decode_frame)
+    got = wire.decode_many([good, odd])
+    assert isinstance(got[0], wire.Frame)
+    assert isinstance(got[1], WireError) and got[1].detail == "numpy said no"
