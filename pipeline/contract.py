@@ -24,6 +24,9 @@ CALIBRATION_SUFFIX = ".calibration.json"
 """A phone's six-position calibration beside its pair, ``<stem>.calibration.json``: a
 quaketag extension outside contract v1 (:mod:`pipeline.io` reads it)."""
 ID_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+"""Building and device ids. Python code checks with ``fullmatch``: in Python's ``re`` the
+``$`` also matches before a final newline, so ``match`` would take ``"b17\n"``. The
+pattern's text also goes to pydantic and FastAPI (Rust's regex, where ``$`` is the end)."""
 
 MIN_RECORDING_S = 20.0
 """At least 10 s of stillness before the shaking and 10 s of quiet after it."""
@@ -93,7 +96,7 @@ def validate_building(doc: object, where: str = BUILDING_FILE) -> ValidationRepo
     if not _check_fields(doc, _BUILDING_REQUIRED, _BUILDING_OPTIONAL, where, report):
         return report
     building_id = doc.get("building_id")
-    if isinstance(building_id, str) and not ID_PATTERN.match(building_id):
+    if isinstance(building_id, str) and not ID_PATTERN.fullmatch(building_id):
         report.problems.append(
             f"{where}: building_id {building_id!r} is not [A-Za-z0-9._-]{{1,64}}"
         )
@@ -123,7 +126,7 @@ def validate_metadata(
         return report
     for key in ("device_id", "building_id"):
         value = doc.get(key)
-        if isinstance(value, str) and not ID_PATTERN.match(value):
+        if isinstance(value, str) and not ID_PATTERN.fullmatch(value):
             report.problems.append(f"{where}: {key} {value!r} is not [A-Za-z0-9._-]{{1,64}}")
     floor = doc.get("floor")
     if isinstance(floor, int) and not isinstance(floor, bool):

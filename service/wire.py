@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -93,6 +94,8 @@ __all__ = [
     "encode_json_noise",
     "frame_to_json",
 ]
+
+log = logging.getLogger(__name__)
 
 MAGIC = b"QTAG"
 VERSION = 1
@@ -237,7 +240,7 @@ class Frame:
 
 
 def _check_device_id(device_id: object) -> None:
-    if not isinstance(device_id, str) or not ID_PATTERN.match(device_id):
+    if not isinstance(device_id, str) or not ID_PATTERN.fullmatch(device_id):
         raise WireError(
             f"device_id {device_id!r} is not [A-Za-z0-9._-]{{1,64}}", code="bad_device_id"
         )
@@ -417,7 +420,14 @@ def decode_many(
         by_length.setdefault(len(buf), []).append(i)
     for length, rows in by_length.items():
         if length > HEADER.size:
-            _decode_rows(bufs, rows, length, max_samples, out)
+            try:
+                _decode_rows(bufs, rows, length, max_samples, out)
+            except Exception:  # a bug here must not cost the batch: those rows one by one
+                log.exception(
+                    "decode_many: %d buffer(s) of %d bytes decoded one by one", len(rows), length
+                )
+                for i in rows:
+                    out[i] = None
     for i, frame in enumerate(out):
         if frame is None:  # refused above, or another layout: the one-frame decoder says why
             try:

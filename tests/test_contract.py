@@ -166,3 +166,11 @@ def test_tag_limits_are_configuration():
         tag_for_drift(0.01, "adobe")
     with pytest.raises(ValueError, match="yellow < red"):
         tag_for_drift(0.01, "x", {"x": {"yellow": 0.03, "red": 0.01}})
+
+
+def test_an_id_with_a_final_newline_is_refused(tmp_path):
+    # Python's `$` also matches before a final newline: the validator must not take "b17\n"
+    report = contract.validate_folder(write_folder(tmp_path, meta_overrides={"device_id": "p\n"}))
+    assert any("device_id 'p\\n' is not" in p for p in report.problems)
+    assert contract.validate_building({**BUILDING, "building_id": "b17\n"}).problems
+    assert not contract.validate_building(BUILDING).problems

@@ -112,7 +112,7 @@ def parse_key(key: str) -> DataKey:
             code="bad_key",
         )
     _, _, building_id, floor, device_id, what = parts
-    if not ID_PATTERN.match(building_id) or not ID_PATTERN.match(device_id):
+    if not ID_PATTERN.fullmatch(building_id) or not ID_PATTERN.fullmatch(device_id):
         raise BadRequest(f"key {key!r}: ids must be [A-Za-z0-9._-]{{1,64}}", code="bad_key")
     if not floor.isdigit() or len(floor) > 4:
         raise BadRequest(f"key {key!r}: floor {floor!r} is not a number 0..9999", code="bad_key")
@@ -262,8 +262,9 @@ class Ingestor:
         (:meth:`_admit`), then the frames of all that passed decoded together
         (:func:`service.wire.decode_many`; ``python -m bench.ingest_stages`` measures what
         that saves), then kind, device and stamps
-        (:meth:`_check_frame`); refusals are recorded in the order received. The chunks'
-        payload hashes are computed here, so that the thread that commits has less to do.
+        (:meth:`_check_frame`, against the server's clock as read once per batch);
+        refusals are recorded in the order received. The chunks' payload hashes are
+        computed here, so that the thread that commits has less to do.
         """
         batch = CheckedBatch([IngestOutcome(key=str(key), kind="?") for key, _, _ in messages])
         for kept in (self._devices, self._keys):

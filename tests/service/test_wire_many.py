@@ -128,3 +128,33 @@ def test_an_unexpected_value_error_refuses_its_buffer_only(monkeypatch):
     got = wire.decode_many([good, odd])
     assert isinstance(got[0], wire.Frame)
     assert isinstance(got[1], WireError) and got[1].detail == "numpy said no"
+
+
+def test_a_device_id_with_a_final_newline_is_refused_by_both_decoders():
+    from service.transport.base import parse_key
+
+    buf = wire.encode_frame(good_frame("b17-f2-p03", 0))
+    # same length: "b17-f2-p03" -> "b17-f2-p0\n"
+    bad = buf.replace(b"b17-f2-p03", b"b17-f2-p0\n")
+    for got in (wire.decode_many([bad, buf])[0], reference(bad, wire.HARD_MAX_SAMPLES_PER_FRAME)):
+        assert isinstance(got, WireError) and got.code == "bad_device_id"
+    with pytest.raises(WireError, match="device_id"):
+        good_frame("p\n", 0)
+    with pytest.raises(Exception, match="ids must be"):
+        parse_key("quaketag/v1/b17/2/p03\n/chunk")
+    assert parse_key("quaketag/v1/b17/2/p03/chunk").device_id == "p03"
+
+
+def test_a_failure_of_the_batch_path_falls_back_to_one_by_one(monkeypatch, caplog):
+    bufs = [wire.encode_frame(good_frame("b17-f2-p03", i)) for i in range(3)]
+    bufs.append(mutated(bufs[0], "nan", 1, 0))
+
+    def broken(bufs, rows, length, max_samples, out):
+        out[rows[0]] = "half-done"  # what a bug might leave behind
+        raise IndexError("a bug")
+
+    monkeypatch.setattr(wire, "_decode_rows", broken)
+    got = wire.decode_many(bufs)
+    for buf, frame in zip(bufs, got, strict=True):
+        assert_same(frame, reference(buf, wire.HARD_MAX_SAMPLES_PER_FRAME))
+    assert "decoded one by one" in caplog.text
