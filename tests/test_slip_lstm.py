@@ -88,7 +88,7 @@ def test_initial_weights_follow_seed_table_4_2():
     model.reset_parameters(torch.Generator().manual_seed(0))
     weights = torch.cat([p.flatten() for n, p in model.named_parameters() if "weight" in n])
     biases = torch.cat([p.flatten() for n, p in model.named_parameters() if "bias" in n])
-    assert abs(float(weights.std()) - 0.01) < 0.0005
+    assert abs(float(weights.detach().std()) - 0.01) < 0.0005
     assert torch.all(biases == 0)
 
 
