@@ -705,6 +705,16 @@ def describe_machine() -> dict:
     return out
 
 
+def machine_text(m: dict) -> str:
+    """A :func:`describe_machine` record as the ingest benches' reports print it."""
+    return (
+        f"{m['nproc']} CPUs ({m['cpu']}), Python {m['python']}, zenoh {m['eclipse-zenoh']}, "
+        f"FastAPI {m['fastapi']}, uvicorn {m['uvicorn']}, SQLAlchemy {m['sqlalchemy']}, "
+        f"psycopg {m.get('psycopg', 'not recorded')}; 1-min load average {m['loadavg_1min']} "
+        "at the start"
+    )
+
+
 # ----------------------------------------------------------------------------- report
 
 
@@ -838,12 +848,8 @@ def markdown(runs: dict[str, dict]) -> str:
         lines.append(f"- {key}: {steps}")
     lines += ["", "Machines and commands, per run:", ""]
     for key in sorted(runs):
-        m = runs[key]["machine"]
         lines.append(
-            f"- {key}: `{runs[key]['bench_command']}`; {m['nproc']} CPUs ({m['cpu']}), Python "
-            f"{m['python']}, zenoh {m['eclipse-zenoh']}, FastAPI {m['fastapi']}, uvicorn "
-            f"{m['uvicorn']}, SQLAlchemy {m['sqlalchemy']}, psycopg {m['psycopg']}; 1-min "
-            f"load average {m['loadavg_1min']} at the start"
+            f"- {key}: `{runs[key]['bench_command']}`; {machine_text(runs[key]['machine'])}"
         )
     lines.append("")
     return "\n".join(lines)

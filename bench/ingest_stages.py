@@ -41,6 +41,7 @@ from bench.ingest import (
     chunks_of,
     describe_machine,
     device_doc,
+    machine_text,
     phones_of,
     store_url,
 )
@@ -158,12 +159,7 @@ def markdown(runs: dict) -> str:
         cells = " | ".join(f"{r['us_per_chunk'][s]:.1f}" for s in STAGES)
         lines.append(f"| {key} | {r['phones']} x {r['seconds']} | {cells} |")
     lines += ["", "Machines:", ""]
-    for key in sorted(runs):
-        m = runs[key]["machine"]
-        lines.append(
-            f"- {key}: {m['nproc']} CPUs ({m['cpu']}), Python {m['python']}, SQLAlchemy "
-            f"{m['sqlalchemy']}; 1-min load average {m['loadavg_1min']} at the start"
-        )
+    lines += [f"- {key}: {machine_text(runs[key]['machine'])}" for key in sorted(runs)]
     lines.append("")
     return "\n".join(lines)
 

@@ -83,6 +83,7 @@ from bench.ingest import (
     STALL_S,
     STEP_NS,
     describe_machine,
+    machine_text,
     phones_of,
     register,
     serve,
@@ -599,10 +600,8 @@ def markdown(runs: dict[str, dict]) -> str:
             lines.append(f"- {name}: **{'PASS' if c['ok'] else 'FAIL'}** ({c['detail']})")
         lines += [
             "",
-            f"Machine: {m['nproc']} CPUs ({m['cpu']}), Python {m['python']}, zenoh "
-            f"{m['eclipse-zenoh']}, FastAPI {m['fastapi']}, uvicorn {m['uvicorn']}, SQLAlchemy "
-            f"{m['sqlalchemy']}; 1-min load average {m['loadavg_1min']} at the start; "
-            f"{r['machine_note']}. Serve: `{r['serve_command']}` with {r['serve_env']}.",
+            f"Machine: {machine_text(m)}; {r['machine_note']}. Serve: `{r['serve_command']}` "
+            f"with {r['serve_env']}.",
             "",
             f"Last line: `{r['last_line']}`",
         ]
