@@ -63,7 +63,7 @@ PGA_M_S2: dict[str, dict[str, float]] = {
 
 YELLOW_LIMIT = DEFAULT_DRIFT_LIMITS[STRUCTURE_TYPE]["yellow"]
 """The chain adds step 5b's error to a building's bands once its largest estimated story
-drift reaches this (:func:`pipeline.chain._with_restoration_error`); the split below is
+drift reaches this (:func:`pipeline.uncertainty.with_restoration_error`); the split below is
 what sets ``drift.restore_error_quantiles``."""
 
 FS_HZ = 200.0

@@ -219,3 +219,37 @@ def _bump_sizes(constraints, bump_integrals):
             progress = True
         if not progress:
             return sizes, spreads
+
+
+def height_base(
+    acc_m_s2: np.ndarray, observed: np.ndarray, elevation_m: np.ndarray, f: int
+) -> np.ndarray:
+    """Floor ``f``'s acceleration guessed from the nearest observed floors at each instant.
+
+    ``acc_m_s2`` / ``observed`` (n, n_floors): the fused floors; ``elevation_m`` (n_floors,).
+    Linear in elevation between the nearest observed floor below and above
+    (floors move in a smooth shape over height), or extrapolated from the two
+    nearest on one side for the top or bottom floor; NaN where neither is
+    possible. The bridge (``base_m_s2`` of :func:`bridge_floor`) corrects it to the
+    ends and the velocity constraint.
+    """
+    acc, elevation = acc_m_s2, elevation_m
+    base = np.full(acc.shape[0], np.nan)
+    need = np.flatnonzero(~observed[:, f])
+    for k in need:
+        seen = np.flatnonzero(observed[k])
+        below, above = seen[seen < f], seen[seen > f]
+        if below.size and above.size:
+            lo, hi = below[-1], above[0]
+        elif below.size >= 2:
+            lo, hi = below[-2], below[-1]
+        elif above.size >= 2:
+            lo, hi = above[0], above[1]
+        else:
+            continue
+        w = (elevation[f] - elevation[lo]) / (elevation[hi] - elevation[lo])
+        base[k] = acc[k, lo] + w * (acc[k, hi] - acc[k, lo])
+    for k in (need - 1, need + 1):  # the run's end samples anchor the shape
+        k = k[(k >= 0) & (k < acc.shape[0])]
+        base[k] = np.where(np.isnan(base[k]), acc[k, f], base[k])
+    return base

@@ -33,6 +33,7 @@ Corroboration (RELIABILITY_TESTS E5, bench/sybil.py):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,3 +140,26 @@ def _persistent(out: np.ndarray, eligible: np.ndarray, fs: float, p: ConsensusPa
     hot = bad > p.window_fraction * np.maximum(seen, 1e-12)
     # every sample of a window centred on a hot sample
     return out | (maximum_filter1d(hot.astype(np.uint8), width, axis=0, mode="constant") > 0)
+
+
+def dissenters(
+    floors: Sequence[int], outvoted_share: Sequence[float], max_share: float
+) -> list[int]:
+    """Indices of the phones to reject for being outvoted by their floor mates.
+
+    A phone its floor mates outvoted on more than ``max_share`` of the shaking is not
+    measuring the floor: a slide the detector missed, a table sliding under it, or a
+    fake. The consensus already drops its disagreeing samples, but the rest are suspect
+    too: a fake sine sits inside the tolerance near its zero crossings and would bias
+    the fusion its way, sample after sample (bench/sybil.py). It is rejected only where
+    at least two of its floor mates stay within the share, so a floor is never emptied
+    by its own disagreement (that floor is *contested* instead,
+    :func:`pipeline.tagging.contested_floors`).
+    """
+    out = []
+    for f in sorted(set(floors)):
+        members = [i for i, fl in enumerate(floors) if fl == f]
+        bad = [i for i in members if outvoted_share[i] > max_share]
+        if bad and len(members) - len(bad) >= 2:
+            out.extend(bad)
+    return sorted(out)

@@ -17,17 +17,10 @@ the fraction (E - 1) / E of it (0 where E <= 1). Shapes with far more
 energy than the noise's pass untouched, so the filter changes little where
 the shaking is strong. No shape is assumed: they are the data's own.
 
-Off by default (``drift.height_filter`` in :mod:`pipeline.chain`). Measured
-with ``python -m bench.assess --config '{"drift": {"height_filter": true}}'``
-(bench/results/height_filter/): on the 10-story greens, where the drift noise
-is 10-20 % of a story's peak, the median story errors fell from 13.0 / 13.7 /
-11.9 % to 9.3 / 9.7 / 11.5 %. Over the whole bench the sticking stories got
-worse (7.1 % against 6.7 %) and the 90 % band held fewer true peaks (91.6 %
-against 94.9 % at config v8: the filtered bootstrap draws spread less, while the
-errors the filter cannot see stay); the placards were the same. The filter
-cannot remove errors that a floor's phones share: the floor's time base
-(step 2) and its phones' mean scale error. Both scale with the floor's whole
-motion.
+Off by default (``drift.height_filter`` in :mod:`pipeline.config`); its measured effect
+on the assessment bench is in bench/results/height_filter/. The filter cannot remove
+errors that a floor's phones share: the floor's time base (step 2) and its phones' mean
+scale error. Both scale with the floor's whole motion.
 """
 
 from __future__ import annotations
@@ -35,6 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from pipeline import integrate
+from pipeline.noise_draws import noise_disp_draws
 
 NOISE_ENERGY = 1.0
 """Expected mean-square energy of the noise in any shape, in noise units (by construction)."""
@@ -109,3 +105,25 @@ def fit_height_filter(
     else:
         matrix = ((shapes * weights) @ shapes.T) * (sd[None, :] / sd[:, None])
     return HeightFilter(matrix=matrix, energies=energies, weights=weights, floors=tuple(floors))
+
+
+def fit_for_floors(
+    floor_acc: np.ndarray,
+    measured: np.ndarray,
+    window: integrate.ShakingWindow,
+    fs: float,
+    corner_hz: float,
+    *,
+    seed: int,
+) -> HeightFilter | None:
+    """The filter of the ``measured`` floors of ``floor_acc`` (n, n_floors), fitted on their
+    step-5 displacements (high-passed at ``corner_hz``, without step 5b) against noise
+    draws integrated alike (:func:`pipeline.noise_draws.noise_disp_draws`, seeded by
+    ``seed``); None with fewer than ``MIN_FLOORS`` measured floors (it would be the identity).
+    """
+    cols = np.flatnonzero(measured)
+    if cols.size < MIN_FLOORS:
+        return None
+    disp = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner_hz).disp_m
+    noise = noise_disp_draws(floor_acc, measured, window, fs, (corner_hz,), seed)[:, 0]
+    return fit_height_filter(disp, noise, floors=tuple(int(c) for c in cols))

@@ -122,7 +122,7 @@ def _result_line(result: dict) -> str:
 
 
 def cmd_slip(args: argparse.Namespace) -> int:
-    from pipeline.chain import slip_mask_rows
+    from pipeline.preprocess import slip_mask_rows
     from pipeline.io import read_recording
 
     params = {}

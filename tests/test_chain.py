@@ -7,9 +7,13 @@ import pytest
 
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
-from pipeline import chain, drift
-from pipeline.chain import CONFIG_VERSION, assess_folder, merge_config, slip_mask_rows
+from pipeline import consensus, drift, uncertainty
+from pipeline.chain import assess_folder
+from pipeline.config import CONFIG_VERSION, chain_config
+from pipeline.displacement import Integration, floor_displacements
 from pipeline.io import read_recording
+from pipeline.preprocess import slip_mask_rows
+from pipeline.tagging import contested_floors, placard
 from service.cli import main
 
 BUILDING = {
@@ -58,6 +62,7 @@ def test_result_follows_the_contract(full):
         assert story["peak_idr_low"] <= story["peak_idr"] <= story["peak_idr_high"]
     assert all(len(f["devices_used"]) == 3 for f in result["floors"])
     assert result["provenance"]["config"]["version"] == CONFIG_VERSION
+    assert result["provenance"]["height_filter"] is None  # step 6a is off by default
     assert result["provenance"]["config"]["slip"]["method"] == "lstm"
     timings = result["provenance"]["timings_s"]
     assert set(timings) == {"stamps", "denoise", "slip", "sync", "fuse", "integrate", "drift"}
@@ -160,7 +165,7 @@ def test_step_4b_puts_every_floor_on_the_ground_floors_time_base(full_folder, tm
 )
 def test_step_4b_settings_are_checked(params, match):
     with pytest.raises(ValueError, match=match):
-        merge_config({"sync": params})
+        chain_config({"sync": params})
 
 
 def test_floor_without_phones_is_interpolated(tmp_path):
@@ -201,19 +206,17 @@ def test_placard_is_never_less_severe_than_the_truth(tmp_path, pga, seed):
 
 
 def test_config_overrides_are_checked():
-    assert (
-        merge_config({"fuse": {"process_noise_m2_s4": 0.1}})["fuse"]["process_noise_m2_s4"] == 0.1
-    )
+    assert chain_config({"fuse": {"process_noise_m2_s4": 0.1}}).fuse.process_noise_m2_s4 == 0.1
     with pytest.raises(ValueError, match="unknown chain step"):
-        merge_config({"teleport": {}})
+        chain_config({"teleport": {}})
     with pytest.raises(ValueError, match="unknown parameters"):
-        merge_config({"fuse": {"q": 1}})
+        chain_config({"fuse": {"q": 1}})
     with pytest.raises(ValueError, match="must be an object"):
-        merge_config({"fuse": 5})
+        chain_config({"fuse": 5})
     with pytest.raises(ValueError, match="object of steps"):
-        merge_config([1])
+        chain_config([1])
     with pytest.raises(ValueError, match="grid_fs_hz"):
-        merge_config({"stamps": {"grid_fs_hz": 0}})
+        chain_config({"stamps": {"grid_fs_hz": 0}})
 
 
 def test_cli_assess_and_slip(tmp_path, capsys):
@@ -271,73 +274,63 @@ def test_a_fake_phone_outvoted_by_its_floor_mates_is_rejected(full_folder, full,
 
 
 def test_a_placard_resting_on_a_contested_floor_is_not_posted():
-    from pipeline.chain import _contested_floors, _tag
-
     def story(k, peak):
         return {"story": k, "source": "measured", "peak_idr": peak,
                 "peak_idr_low": 0.9 * peak, "peak_idr_high": 1.1 * peak}  # fmt: skip
 
     stories = [story(1, 0.004), story(2, 0.03)]  # story 2 (floors 1-2) makes it red
-    cfg = merge_config(None)
-    assert _tag(stories, "steel-moment-frame", cfg, {})[0] == "red"
-    tag, _, reason = _tag(stories, "steel-moment-frame", cfg, {2: 1})
-    assert tag == "unknown" and "floor 2 is contested" in reason
-    assert _tag(stories, "steel-moment-frame", cfg, {0: 1})[0] == "red"  # not what drives it
-    assert _tag([story(1, 0.004)], "steel-moment-frame", cfg, {1: 3})[0] == "green"
+    assert placard(stories, "steel-moment-frame", None, {}).tag == "red"
+    posted = placard(stories, "steel-moment-frame", None, {2: 1})
+    assert posted.tag == "unknown" and "floor 2 is contested" in posted.reason
+    assert placard(stories, "steel-moment-frame", None, {0: 1}).tag == "red"  # not what drives it
+    assert placard([story(1, 0.004)], "steel-moment-frame", None, {1: 3}).tag == "green"
 
     # floor 1: two phones outvoted on 30 % of the shaking, a camp; floor 2: one on 10 %
     # (under the 20 % share); floor 3: a lone dissenter, not a camp; floor 4: rejected
     # at an earlier step (no share)
     spec = [(1, 0.3), (1, 0.3), (1, 0.0), (2, 0.1), (2, 0.0), (3, 0.6), (3, 0.0), (4, None)]
-    assert _contested_floors(_phones_outvoted(spec), cfg) == {1: 2}
-
-
-def _phones_outvoted(spec):
-    """Bare phones for the tag rules: (floor, share of the shaking outvoted)."""
-    from pipeline.chain import _Phone
-
-    return [_Phone(rec=None, floor=floor, outvoted_share=share) for floor, share in spec]
+    tag = chain_config().tag
+    shares = contested_floors(
+        spec, min_phones=tag.contested_min_phones, fraction=tag.contested_fraction
+    )
+    assert shares == {1: 2}
 
 
 def test_a_lone_dissenter_is_rejected_only_while_two_floor_mates_agree():
-    from pipeline.chain import _outvoted
-
-    cfg = merge_config(None)  # max_outvoted_fraction 0.25
+    limit = chain_config().drift.max_outvoted_fraction  # 0.25
     spec = [(0, 0.26), (0, 0.25), (0, 0), (0, 0), (1, 0.4), (1, 0), (2, 0.5), (2, 0.5), (2, 0)]
     # floor 0: 26 % is over the share, 25 % is not; floor 1 keeps one mate only;
     # floor 2's two dissenters leave one mate: nobody is rejected there either
-    assert _outvoted(_phones_outvoted(spec), cfg) == {0: 0.26}
+    floors, shares = zip(*spec, strict=True)
+    assert consensus.dissenters(floors, shares, limit) == [0]
 
 
 def test_a_partly_unknown_building_is_red_only_when_a_known_band_reaches_red():
-    from pipeline.chain import _tag
-
-    cfg = merge_config(None)
     unknown = {"story": 3, "source": "unknown", "peak_idr": None}
 
     def story(k, peak, high):
         return {"story": k, "source": "measured", "peak_idr": peak,
                 "peak_idr_low": 0.8 * peak, "peak_idr_high": high}  # fmt: skip
 
-    tag, _, reason = _tag([story(1, 0.02, 0.024), story(2, 0.01, 0.012), unknown],
-                          "steel-moment-frame", cfg)  # fmt: skip
-    assert tag == "unknown" and "do not reach red" in reason
-    tag, peak, _ = _tag([story(1, 0.022, 0.027), story(2, 0.01, 0.012), unknown],
-                        "steel-moment-frame", cfg)  # fmt: skip
-    assert (tag, peak) == ("red", 0.022)
+    posted = placard([story(1, 0.02, 0.024), story(2, 0.01, 0.012), unknown],
+                     "steel-moment-frame")  # fmt: skip
+    assert posted.tag == "unknown" and "do not reach red" in posted.reason
+    posted = placard([story(1, 0.022, 0.027), story(2, 0.01, 0.012), unknown],
+                     "steel-moment-frame")  # fmt: skip
+    assert (posted.tag, posted.max_peak_idr) == ("red", 0.022)
 
 
 def test_the_model_error_joins_the_bootstrap_band_in_quadrature():
-    cfg = merge_config({"drift": {"model_error_fraction": 0.1, "band_level": 0.9}})
+    cfg = chain_config({"drift": {"model_error_fraction": 0.1, "band_level": 0.9}}).drift
     peak = np.array([0.01, 0.02])
-    bootstrap = (np.array([0.0, -0.003]), np.array([0.0, 0.004]))
-    low, high = chain._with_model_error(bootstrap, peak, cfg)
+    bootstrap = uncertainty.Band(np.array([0.0, -0.003]), np.array([0.0, 0.004]))
+    low, high = uncertainty.with_model_error(bootstrap, peak, cfg)
     z = 1.6448536269514722  # the normal's 95th percentile: a two-sided 90 % band
     np.testing.assert_allclose(high, [z * 0.001, np.hypot(0.004, z * 0.002)])
     np.testing.assert_allclose(low, [-z * 0.001, -np.hypot(0.003, z * 0.002)])
-    off = merge_config({"drift": {"model_error_fraction": 0.0}})
-    band = (np.array([-0.001]), np.array([0.002]))
-    assert chain._with_model_error(band, np.array([0.01]), off) is band
+    off = chain_config({"drift": {"model_error_fraction": 0.0}}).drift
+    band = uncertainty.Band(np.array([-0.001]), np.array([0.002]))
+    assert uncertainty.with_model_error(band, np.array([0.01]), off) is band
 
 
 def test_restored_stories_carry_step_5b_error_once_past_the_yellow_limit():
@@ -346,43 +339,43 @@ def test_restored_stories_carry_step_5b_error_once_past_the_yellow_limit():
     peak (1 - 1 / (1 + q95)), in quadrature with the band, on restored stories only."""
     from types import SimpleNamespace
 
-    cfg = merge_config({"drift": {"restore_error_quantiles": [-0.375, 0.075]}})
+    cfg = chain_config({"drift": {"restore_error_quantiles": [-0.375, 0.075]}}).drift
     peak = np.array([0.012, 0.004])
-    band = (np.array([-0.002, -0.001]), np.array([0.003, 0.001]))
+    band = uncertainty.Band(np.array([-0.002, -0.001]), np.array([0.003, 0.001]))
     restored = SimpleNamespace(applied=np.array([True, False]))
-    low, high = chain._with_restoration_error(band, peak, restored, 0.007, cfg)
+    low, high = uncertainty.with_restoration_error(band, peak, restored, 0.007, cfg)
     up, down = 0.012 * (1 / 0.625 - 1), 0.012 * (1 - 1 / 1.075)
     np.testing.assert_allclose(high, [np.hypot(0.003, up), 0.001])
     np.testing.assert_allclose(low, [-np.hypot(0.002, down), -0.001])
     # a building whose every story stays under the yellow limit keeps its band
-    assert chain._with_restoration_error(band, peak / 2, restored, 0.007, cfg) is band
-    assert chain._with_restoration_error(band, peak, None, 0.007, cfg) is band
+    assert uncertainty.with_restoration_error(band, peak / 2, restored, 0.007, cfg) is band
+    assert uncertainty.with_restoration_error(band, peak, None, 0.007, cfg) is band
 
 
 @pytest.mark.parametrize("quantiles", [[0.1, 0.2], [-1.0, 0.1], [-0.3], "wide", [-0.3, True]])
 def test_restore_error_quantiles_are_checked(quantiles):
     with pytest.raises(ValueError, match="restore_error_quantiles"):
-        merge_config({"drift": {"restore_error_quantiles": quantiles}})
+        chain_config({"drift": {"restore_error_quantiles": quantiles}})
 
 
 def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
-    from pipeline.chain import _floor_displacements, _widen_for_corner
     from pipeline.integrate import ShakingWindow
 
     fs, heights, corner = 200.0, np.array([3.5, 3.5, 3.5]), 0.25
-    cfg = merge_config({"drift": {"restore_low_band": False}})
+    cfg = chain_config({"drift": {"restore_low_band": False}})
     t = np.arange(round(70 * fs)) / fs
     rng = np.random.default_rng(11)
     noise = rng.normal(0.0, 0.03, size=(t.size, 4))  # fused floors, still and shaking alike
     window = ShakingWindow(round(12 * fs), t.size, fs)
     measured = np.ones(4, dtype=bool)
 
+    plan = Integration(fs, window, heights, corner, cfg.drift)
+
     def widened(floor_acc):
-        filled, _ = _floor_displacements(floor_acc, measured, window, fs, corner, heights, cfg)
+        filled, _ = floor_displacements(floor_acc, measured, plan)
         peak = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
-        zero = (np.zeros(3), np.zeros(3))
-        args = (floor_acc, measured, window, fs, heights, corner, cfg)
-        return _widen_for_corner(zero, peak, *args)[1]
+        zero = uncertainty.Band(np.zeros(3), np.zeros(3))
+        return uncertainty.widen_for_corner(zero, peak, floor_acc, measured, plan, cfg).high
 
     # noise alone: the softer corner's rise is the noise's, and the band stays put
     np.testing.assert_array_equal(widened(noise), 0.0)
@@ -397,11 +390,10 @@ def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
 
 
 def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
-    from pipeline.chain import _floor_displacements, _noise_peak_bias
     from pipeline.integrate import ShakingWindow
 
     fs, heights, corner = 200.0, np.array([3.5]), 0.25
-    cfg = merge_config({"drift": {"restore_low_band": False}})
+    cfg = chain_config({"drift": {"restore_low_band": False}})
     t = np.arange(round(60 * fs)) / fs
     window = ShakingWindow(round(12 * fs), t.size, fs)
     measured = np.ones(2, dtype=bool)
@@ -410,10 +402,12 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
     signal = np.zeros((t.size, 2))
     signal[:, 1] = np.gradient(np.gradient(roof, 1 / fs), 1 / fs)
 
+    plan = Integration(fs, window, heights, corner, cfg.drift)
+
     def peak_and_bias(acc):
-        filled, _ = _floor_displacements(acc, measured, window, fs, corner, heights, cfg)
+        filled, _ = floor_displacements(acc, measured, plan)
         idr = drift.story_drift_ratios(filled.disp_m, heights)
-        bias = _noise_peak_bias(idr, acc, measured, window, fs, heights, corner, cfg)
+        bias = uncertainty.noise_peak_bias(idr, acc, measured, plan)
         return drift.peak_abs(idr)[0], bias[0]
 
     truth, no_bias = peak_and_bias(signal)  # no noise in the stillness: no lift
@@ -426,7 +420,8 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
         corrected.append(peak - bias - truth)
     assert np.mean(raw) > 0.15 * truth  # the noise lifts the peak (26 % here)
     assert abs(np.mean(corrected)) < 0.5 * np.mean(raw)  # 9 % left
-    off = merge_config({"drift": {"restore_low_band": False, "noise_bias_correction": False}})
-    filled, _ = _floor_displacements(noisy, measured, window, fs, corner, heights, off)
+    off = chain_config({"drift": {"restore_low_band": False, "noise_bias_correction": False}})
+    off_plan = Integration(fs, window, heights, corner, off.drift)
+    filled, _ = floor_displacements(noisy, measured, off_plan)
     idr = drift.story_drift_ratios(filled.disp_m, heights)
-    assert _noise_peak_bias(idr, noisy, measured, window, fs, heights, corner, off)[0] == 0.0
+    assert uncertainty.noise_peak_bias(idr, noisy, measured, off_plan)[0] == 0.0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline import drift
-from pipeline.chain import merge_config
+from pipeline.config import chain_config
 from pipeline.height_filter import MIN_FLOORS, fit_height_filter
 
 K = 8  # floors
@@ -100,9 +100,12 @@ def test_bad_inputs_are_refused(disp, noise, match):
 
 
 def test_the_chain_filter_brings_the_story_drifts_closer_to_the_noise_free_ones():
-    """``_height_filter`` with the chain's own noise draws, through ``_floor_displacements``:
+    """``fit_for_floors`` with the chain's own noise draws, through ``floor_displacements``:
     the noise-free record processed alike is the reference."""
-    from pipeline.chain import _floor_displacements, _height_filter
+    from dataclasses import replace
+
+    from pipeline.displacement import Integration, floor_displacements
+    from pipeline.height_filter import fit_for_floors
     from pipeline.integrate import ShakingWindow
 
     fs, corner = 100.0, 0.25
@@ -114,18 +117,19 @@ def test_the_chain_filter_brings_the_story_drifts_closer_to_the_noise_free_ones(
     noisy = clean + np.random.default_rng(8).normal(0.0, 0.03, clean.shape)
     window = ShakingWindow(round(12 * fs), t.size, fs)
     measured = np.ones(K, dtype=bool)
-    cfg = merge_config({"drift": {"restore_low_band": False, "height_filter": True}})
+    cfg = chain_config({"drift": {"restore_low_band": False, "height_filter": True}})
+    plan = Integration(fs, window, heights, corner, cfg.drift)
 
     def stories(acc, height=None):
-        filled, _ = _floor_displacements(
-            acc, measured, window, fs, corner, heights, cfg, height=height
-        )
+        filled, _ = floor_displacements(acc, measured, replace(plan, height=height))
         return drift.story_drift_ratios(filled.disp_m, heights)
 
     reference = stories(clean)
-    height = _height_filter(noisy, measured, window, fs, corner, cfg)
+    height = fit_for_floors(noisy, measured, window, fs, corner, seed=cfg.drift.band_seed)
     assert height is not None and height.floors == tuple(range(K))
     raw = np.sqrt(np.mean((stories(noisy) - reference) ** 2))
     filtered = np.sqrt(np.mean((stories(noisy, height) - reference) ** 2))
     assert filtered < 0.7 * raw
-    assert _height_filter(noisy, measured, window, fs, corner, merge_config()) is None  # off
+    few = measured.copy()
+    few[MIN_FLOORS - 1 :] = False
+    assert fit_for_floors(noisy, few, window, fs, corner, seed=0) is None  # too few floors

@@ -3,8 +3,8 @@
 A labelled folder is a ``quaketag simulate`` output: a contract folder plus ``truth/`` with one
 ``<device>.slip.csv`` per phone (``time_s,sliding,sliding_vs_floor``, one row per recorded
 row). Each phone goes through exactly what the chain's slip step sees
-(:func:`pipeline.chain.own_record`: stamps cleaned, gap-aware resampling at the nominal rate,
-MODWPT on x and y, then :func:`pipeline.slip.horizontal_acceleration` and
+(:func:`pipeline.preprocess.prepare_phone`: stamps cleaned, gap-aware resampling at the nominal
+rate, MODWPT on x and y, then :func:`pipeline.slip.horizontal_acceleration` and
 :func:`pipeline.slip.denoised_magnitude`), so a classifier is trained on the inputs it will get.
 
 The label is CONTRACT §6's ``sliding`` (speed relative to the phone's own surface above
@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import chain, io, slip
+from pipeline import io, slip
+from pipeline.preprocess import PreparedPhone, already_denoised, prepare_phone
 
 __all__ = [
     "ACTIVE_MARGIN_S",
@@ -101,13 +102,14 @@ def active_window(magnitude_m_s2: np.ndarray, fs: float) -> slice:
     return slice(max(0, int(lo) - margin), min(energy.size, int(hi) + margin + 1))
 
 
-def _grid_labels(rec: chain.OwnRecord, row_labels: np.ndarray) -> np.ndarray:
+def _grid_labels(rec: PreparedPhone, row_labels: np.ndarray) -> np.ndarray:
     """Label of every grid sample: that of the nearest kept row (False where invalid)."""
-    kept_labels = row_labels[rec.kept_rows]
+    kept_labels = row_labels[rec.grid.kept_rows]
     t_grid = rec.own.time_s
-    right = np.clip(np.searchsorted(rec.kept_time_s, t_grid), 1, rec.kept_time_s.size - 1)
+    kept_t = rec.grid.kept_time_s
+    right = np.clip(np.searchsorted(kept_t, t_grid), 1, kept_t.size - 1)
     left = right - 1
-    nearer_left = (t_grid - rec.kept_time_s[left]) <= (rec.kept_time_s[right] - t_grid)
+    nearer_left = (t_grid - kept_t[left]) <= (kept_t[right] - t_grid)
     nearest = np.where(nearer_left, left, right)
     return kept_labels[nearest] & rec.own.valid
 
@@ -125,10 +127,11 @@ def iter_labelled_folder(folder: str | Path) -> Iterator[LabelledPhone]:
             raise ValueError(
                 f"{label_path}: {row_labels.size} labels for {recording.time_s.size} rows"
             )
-        rec = chain.own_record(recording)
+        rec = prepare_phone(recording)
         fs = rec.own.fs
-        horizontal = slip.horizontal_acceleration(rec.denoised_m_s2, fs, pre_event=rec.pre_event)
-        magnitude = slip.denoised_magnitude(horizontal, fs, denoise=lambda x, fs: x)
+        pre = rec.grid.pre_event
+        horizontal = slip.horizontal_acceleration(rec.denoised_m_s2, fs, pre_event=pre)
+        magnitude = slip.denoised_magnitude(horizontal, fs, denoise=already_denoised)
         yield LabelledPhone(
             scenario=folder.name,
             device_id=recording.metadata.device_id,

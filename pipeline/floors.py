@@ -1,0 +1,172 @@
+"""From the phones' columns on the building grid to one record per floor (seed Ch. 5 step 4).
+
+The floor consensus drops samples where a phone disagrees with its floor mates
+(:mod:`pipeline.consensus`), the Kalman filter fuses the rest (:mod:`pipeline.fusion`),
+the bridge carries each floor through the runs where all its phones slide
+(:mod:`pipeline.bridge`), and the shaking window is found on the fused floors. The
+coverage rule then says which floors are measured well enough to integrate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import bridge, consensus, drift, fusion, integrate
+from pipeline.config import ChainConfig, DriftSettings
+
+
+class NoShaking(Exception):
+    """The fused records hold no shaking window."""
+
+
+@dataclass(frozen=True)
+class Columns:
+    """The live phones on the building grid, one column each.
+
+    ``t0_s``: the grid's start, s after the building epoch; ``acc_m_s2`` (n, k) NaN where
+    missing; ``usable`` (n, k) valid, sticking and not outvoted; ``sliding`` (n, k) the
+    widened slip masks; ``floors`` (k,); ``noise_var`` (k,) (m/s^2)^2; ``offset_sd_s`` (k,)
+    the clocks' sd; ``outvoted`` (n, k) where the floor consensus dropped a sample.
+    """
+
+    t0_s: float
+    fs: float
+    acc_m_s2: np.ndarray
+    usable: np.ndarray
+    sliding: np.ndarray
+    floors: np.ndarray
+    noise_var: np.ndarray
+    offset_sd_s: np.ndarray
+    outvoted: np.ndarray
+
+    def has_data(self, n_floors: int) -> np.ndarray:
+        """(n_floors,) True for floors with at least one live phone."""
+        return np.array([np.any(self.floors == f) for f in range(n_floors)])
+
+
+@dataclass(frozen=True)
+class FloorRecords:
+    """The fused floors (:class:`fusion.FusedFloors`), their bridged accelerations
+    ``acc_m_s2`` (n, n_floors) and each floor's :class:`bridge.BridgeReport`."""
+
+    fused: fusion.FusedFloors
+    acc_m_s2: np.ndarray
+    bridges: dict[int, bridge.BridgeReport]
+
+
+def floor_consensus(
+    acc: np.ndarray, usable: np.ndarray, floors: np.ndarray, noise_var: np.ndarray, fs: float,
+    cfg: ChainConfig,
+) -> np.ndarray:  # fmt: skip
+    """(n, k) True where a phone disagrees with its floor mates (:func:`consensus.disagreeing`)."""
+    bad = np.zeros(usable.shape, dtype=bool)
+    for f in np.unique(floors):
+        on = np.flatnonzero(floors == f)
+        bad[:, on] = consensus.disagreeing(
+            acc[:, on], usable[:, on], np.sqrt(noise_var[on]), fs, cfg.consensus
+        )
+    return bad
+
+
+def fuse_and_bridge(
+    columns: Columns, n_floors: int, heights_m: np.ndarray, cfg: ChainConfig
+) -> FloorRecords:
+    """Step 4 and the bridge: every floor's fused record, bridged through its slip runs,
+    shaped there by its neighbours' motion (:func:`bridge.height_base`)."""
+    fused = fusion.fuse_floors(
+        columns.acc_m_s2,
+        columns.usable,
+        columns.floors,
+        columns.noise_var,
+        n_floors,
+        process_noise_m2_s4=cfg.fuse.process_noise_m2_s4,
+    )
+    out = np.array(fused.acc_m_s2)
+    reports = {}
+    elevation = drift.floor_elevations_m(heights_m)
+    for f in range(n_floors):
+        on = columns.floors == f
+        if not on.any():
+            continue
+        base = bridge.height_base(fused.acc_m_s2, fused.observed, elevation, f)
+        out[:, f], reports[f] = bridge.bridge_floor(
+            fused.acc_m_s2[:, f],
+            fused.observed[:, f],
+            columns.acc_m_s2[:, on],
+            columns.usable[:, on],
+            columns.fs,
+            max_bridge_s=cfg.bridge.max_bridge_s,
+            base_m_s2=base,
+        )
+    return FloorRecords(fused, out, reports)
+
+
+def shaking_window(
+    columns: Columns, records: FloorRecords, n_floors: int
+) -> integrate.ShakingWindow:
+    """The shaking window of the observed fused floors; :class:`NoShaking` when none."""
+    has_data = columns.has_data(n_floors)
+    noise_sigma = float(np.sqrt(np.median(columns.noise_var)))
+    try:
+        return integrate.shaking_window(
+            np.where(records.fused.observed[:, has_data], records.acc_m_s2[:, has_data], 0.0),
+            columns.fs,
+            noise_sigma_m_s2=noise_sigma,
+        )
+    except ValueError as exc:
+        raise NoShaking(str(exc)) from exc
+
+
+def unbridged_in_window(report: bridge.BridgeReport, window: integrate.ShakingWindow) -> float:
+    """Seconds of the shaking window the bridge had to fill without a velocity constraint."""
+    total = 0
+    for start, end in report.unbridged:
+        total += max(0, min(end, window.end) - max(start, window.start))
+    return total / window.fs
+
+
+def covered(observed_fraction: float, unbridged_s: float, settings: DriftSettings) -> bool:
+    """A floor is measured if enough of the window was observed and the rest bridged."""
+    return (
+        observed_fraction >= settings.min_observed_fraction
+        and unbridged_s <= settings.max_unbridged_s
+    )
+
+
+def floor_coverage(
+    records: FloorRecords,
+    has_data: np.ndarray,
+    window: integrate.ShakingWindow,
+    settings: DriftSettings,
+) -> tuple[list[dict], np.ndarray]:
+    """Per floor, whether it is measured well enough to integrate and why not: the
+    floors' provenance entries and the (n_floors,) mask of measured floors."""
+    info, measured = [], np.zeros(has_data.size, dtype=bool)
+    w = slice(window.start, window.end)
+    for f in range(has_data.size):
+        entry: dict = {"floor": f}
+        if not has_data[f]:
+            entry["status"] = "no phones"
+        else:
+            observed = float(records.fused.observed[w, f].mean())
+            rep = records.bridges[f]
+            unbridged = unbridged_in_window(rep, window)
+            entry.update(
+                {
+                    "observed_fraction": round(observed, 4),
+                    **rep.as_dict(),
+                    "unbridged_s_in_window": round(unbridged, 3),
+                }
+            )
+            ok = covered(observed, unbridged, settings)
+            measured[f] = ok
+            if ok:
+                entry["status"] = "measured"
+            elif observed < settings.min_observed_fraction:
+                entry["status"] = "too few sticking samples"
+            else:
+                entry["status"] = "gaps too long to bridge"
+        info.append(entry)
+    return info, measured

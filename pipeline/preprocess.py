@@ -1,0 +1,176 @@
+"""One phone's preprocessing: stamps, its own grid, its still noise, step 1's denoising.
+
+The same steps, with the same settings, serve the chain (every phone of a building,
+on the building's grid rate), the command line's row-level slip masks and the slip
+classifiers' training data (:mod:`pipeline.sliplearn.dataset`, at the phone's nominal
+rate), so a classifier is trained on the input it meets in the chain.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import io, resample, slip
+from pipeline.config import ChainConfig, default_config
+from pipeline.denoise import denoise_modwpt
+
+
+class PhoneRejected(ValueError):
+    """A phone the chain cannot use; the message is the reason in its provenance."""
+
+
+@dataclass(frozen=True)
+class OwnGrid:
+    """One phone's record on its own clock, before denoising.
+
+    ``own``: the gap-aware uniform record (t in s after the caller's epoch, on a grid of the
+    caller's rate aligned to multiples of its period); ``pre_event``: the slice of ``own``
+    where the noise is measured (CONTRACT §1's stillness); ``pre_mean_m_s2`` and
+    ``noise_sigma_m_s2`` (3,): its mean and sd there; ``stamp_notes``: what the stamp
+    cleaning did; ``kept_rows`` / ``kept_time_s``: the input rows it kept and their times
+    after the epoch; ``row_time_s``: every input row's time after the epoch, as cleaned.
+    """
+
+    recording: io.PhoneRecording
+    own: resample.UniformRecord
+    pre_event: slice
+    pre_mean_m_s2: np.ndarray
+    noise_sigma_m_s2: np.ndarray
+    stamp_notes: tuple[str, ...]
+    kept_rows: np.ndarray
+    kept_time_s: np.ndarray
+    row_time_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class PreparedPhone:
+    """:class:`OwnGrid` plus step 1: ``denoised_m_s2`` (m, 3), x and y denoised by MODWPT
+    with the phone's own noise, z as resampled."""
+
+    grid: OwnGrid
+    denoised_m_s2: np.ndarray
+
+    @property
+    def own(self) -> resample.UniformRecord:
+        return self.grid.own
+
+
+def pre_event_slice(own: resample.UniformRecord, cfg: ChainConfig) -> slice:
+    """The samples of ``own`` inside the config's pre-event window."""
+    fs = own.fs
+    return slice(round(cfg.pre_event.start_s * fs), round(cfg.pre_event.end_s * fs))
+
+
+def own_grid(
+    recording: io.PhoneRecording, *, fs_hz: float, epoch_s: float | None, cfg: ChainConfig
+) -> OwnGrid:
+    """Clean the stamps, resample on the phone's own clock at ``fs_hz``, measure the noise.
+
+    Times are s after ``epoch_s`` (UNIX s; None: the first kept stamp).
+
+    Gaps are judged in the phone's own periods whatever the grid rate
+    (``stamps.max_gap_periods``). Raises :class:`PhoneRejected` for stamps that cannot be
+    cleaned, a pre-event window without stillness (under 80 % of it holds data) and a
+    stuck sensor (an axis constant through it).
+    """
+    nominal = recording.metadata.nominal_rate_hz
+    try:
+        clean = resample.clean_stamps(recording.time_s, nominal)
+        if epoch_s is None:
+            epoch_s = float(clean.time_s[0])
+        t = clean.time_s - epoch_s
+        acc = np.asarray(recording.acc_m_s2)[clean.kept]
+        gap = cfg.stamps.max_gap_periods * max(1.0, fs_hz / nominal)
+        t0 = math.ceil(t[0] * fs_hz) / fs_hz
+        own = resample.resample_uniform(t, acc, fs_hz, t0_s=t0, max_gap_periods=gap)
+    except ValueError as exc:
+        raise PhoneRejected(f"bad timestamps: {exc}") from exc
+    pre = pre_event_slice(own, cfg)
+    window = own.acc_m_s2[pre]
+    if window.shape[0] < 2 or np.mean(own.valid[pre]) < 0.8:
+        raise PhoneRejected("no pre-event stillness to measure noise")
+    sigma = np.nanstd(window, axis=0)
+    if not np.all(sigma > 0):
+        raise PhoneRejected("pre-event record is constant (sensor stuck)")
+    return OwnGrid(
+        recording=recording,
+        own=own,
+        pre_event=pre,
+        pre_mean_m_s2=np.nanmean(window, axis=0),
+        noise_sigma_m_s2=sigma,
+        stamp_notes=tuple(clean.notes),
+        kept_rows=np.asarray(clean.kept),
+        kept_time_s=t,
+        row_time_s=clean.row_time_s - epoch_s,
+    )
+
+
+def denoise_phone(grid: OwnGrid, cfg: ChainConfig) -> PreparedPhone:
+    """Step 1 (seed §3.3.2) on x and y with the phone's own pre-event noise."""
+    settings = cfg.denoise
+    acc = np.array(grid.own.acc_m_s2)
+    for axis in (0, 1):
+        acc[:, axis] = denoise_modwpt(
+            acc[:, axis],
+            grid.own.fs,
+            wavelet=settings.wavelet,
+            level=settings.level,
+            noise_sigma_m_s2=float(grid.noise_sigma_m_s2[axis]),
+        )
+    return PreparedPhone(grid=grid, denoised_m_s2=acc)
+
+
+def prepare_phone(
+    recording: io.PhoneRecording, *, fs_hz: float | None = None, cfg: ChainConfig | None = None
+) -> PreparedPhone:
+    """One phone alone: :func:`own_grid` then :func:`denoise_phone`, at ``fs_hz`` (default
+    the phone's nominal rate), t = 0 at its first kept stamp.
+
+    Raises ValueError naming the device when the phone cannot be used.
+    """
+    cfg = default_config() if cfg is None else cfg
+    fs = float(recording.metadata.nominal_rate_hz if fs_hz is None else fs_hz)
+    try:
+        return denoise_phone(own_grid(recording, fs_hz=fs, epoch_s=None, cfg=cfg), cfg)
+    except ValueError as exc:
+        raise ValueError(
+            f"{recording.device_id}: {exc} (CONTRACT §1 asks for >= 10 s of stillness first)"
+            if "pre-event" in str(exc)
+            else f"{recording.device_id}: {exc}"
+        ) from exc
+
+
+def row_index(phone: PreparedPhone) -> np.ndarray:
+    """Every input row's nearest sample of the phone's own grid."""
+    return resample.grid_index(phone.own, phone.grid.row_time_s)
+
+
+def slip_mask_rows(
+    recording: io.PhoneRecording, *, method: str = "lstm", **params: object
+) -> np.ndarray:
+    """CONTRACT §6: one 0/1 sliding flag per input row, in input order.
+
+    The recording goes through :func:`prepare_phone`, the slip method (``params`` are its
+    parameters, e.g. ``mu_k`` for ``"threshold"``) runs on that grid, and every input row
+    takes the flag of its nearest grid sample (rows inside gaps, where no grid sample
+    holds data, are 0).
+    """
+    phone = prepare_phone(recording)
+    result = slip.detect_slip(
+        phone.denoised_m_s2,
+        phone.own.fs,
+        method=method,
+        pre_event=phone.grid.pre_event,
+        denoise=already_denoised,
+        **params,
+    )
+    index = row_index(phone)
+    return (result.mask[index] & phone.own.valid[index]).astype(np.int8)
+
+
+def already_denoised(x: np.ndarray, fs: float) -> np.ndarray:
+    """The denoiser a slip method is given for a record step 1 has denoised: none."""
+    return x
