@@ -11,11 +11,11 @@ For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
 2. register buildings of ``--phones-per-building`` phones (10 floors) and the N devices
    through the admin REST API;
 3. build every phone's T chunks of 200 samples (1 s at 200 Hz, quiet noise around gravity,
-   stamps in the last T seconds) with :class:`service.wire.Frame`, then send them phone
+   stamps in the last T seconds) with :class:`protocol.wire.Frame`, then send them phone
    group by phone group (``--rss-group`` phones, second by second inside a group) with the
-   project's senders: :class:`service.transport.zenoh_transport.ZenohSender` (one
+   project's senders: :class:`protocol.zenoh_sender.ZenohSender` (one
    publisher per key, ``CongestionControl.BLOCK`` + ``Reliability.RELIABLE``) or
-   :class:`service.transport.http.HttpSender` (binary frames, one request per phone holding
+   :class:`protocol.http_sender.HttpSender` (binary frames, one request per phone holding
    its T chunks, ``--http-clients`` senders in parallel; an answer comes after commit);
 4. count every ``(device_id, seq)`` in the store with SQLAlchemy. Over zenoh (fire and
    forget) the store is polled every 10 ms until it holds every chunk sent (or nothing
@@ -133,7 +133,7 @@ def phones_of(n_phones: int, per_building: int) -> list[Phone]:
 def chunks_of(phone_index: int, device_id: str, seconds: int, t0_ns: int):
     """One phone's ``seconds`` chunks of 1 s at 200 Hz (noise of 0.02 m/s^2 around gravity)."""
     from pipeline.units import STANDARD_GRAVITY_M_S2
-    from service.wire import Frame, FrameKind
+    from protocol.wire import Frame, FrameKind
 
     rng = np.random.default_rng(phone_index)
     acc = rng.normal(0.0, 0.02, size=(seconds * SAMPLES_PER_CHUNK, 3))
@@ -293,8 +293,8 @@ def _started(cmd: list[str], env: dict[str, str], log_path: Path, ready: str) ->
 
 RAW_ZENOH = r"""
 import sys, threading, time, zenoh
-from service.transport.zenoh_transport import zenoh_config
-from service.transport.base import CHUNK_SUBSCRIPTION
+from protocol.zenoh_sender import zenoh_config
+from protocol.keys import CHUNK_SUBSCRIPTION
 endpoint, expected, timeout_s = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 session = zenoh.open(zenoh_config(listen=[endpoint], connect=[]))
 state = {"n": 0, "t_last": 0.0}
@@ -412,7 +412,7 @@ def send_http(api: str, devices, frames: dict, group: int, clients: int, pid: in
     The answer of each request comes after commit, so the last answer is the last commit.
     Returns the result and the set of stored ``(device_id, seq)`` the answers reported.
     """
-    from service.transport.http import HttpSender
+    from protocol.http_sender import HttpSender
 
     acknowledged: set[tuple[str, int]] = set()
     lock = threading.Lock()
@@ -496,7 +496,7 @@ def postgres_schema(url: str) -> Iterator[str]:
 
 def raw_zenoh(devices, frames: dict, group: int) -> float:
     """Chunks/s of a bare zenoh subscriber that only counts (same sender, keys and payloads)."""
-    from service.transport.zenoh_transport import ZenohSender
+    from protocol.zenoh_sender import ZenohSender
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     expected = sum(len(v) for v in frames.values())
@@ -551,9 +551,9 @@ def raw_http(devices, frames: dict, group: int, clients: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from protocol.senders import DeviceRef
+    from protocol.zenoh_sender import ZenohSender
     from service.store.db import make_engine
-    from service.transport import DeviceRef
-    from service.transport.zenoh_transport import ZenohSender
 
     mach = describe_machine()  # the load average before this run adds its own
     phones = phones_of(args.phones, args.phones_per_building)

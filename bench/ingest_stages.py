@@ -5,8 +5,8 @@ zenoh threads, the checking and committing threads and the workers share 2
 cores; its rate moves by a third from one run to the next. This bench takes
 the stages apart, with nothing else running in the process:
 
-1. ``decode_frame``: :func:`service.wire.decode_frame` of each zenoh payload, one by one;
-2. ``decode_many``: :func:`service.wire.decode_many` of the same payloads together (what
+1. ``decode_frame``: :func:`protocol.wire.decode_frame` of each zenoh payload, one by one;
+2. ``decode_many``: :func:`protocol.wire.decode_many` of the same payloads together (what
    the zenoh ingest does);
 3. ``check_many``: :meth:`service.transport.Ingestor.check_many`, every check of a zenoh
    batch (the token query, key, token, frame, stamps, the payload hash) on batches of
@@ -61,11 +61,13 @@ def _best_us(fn: Callable[[], object], n_chunks: int, repeat: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from service import migrations, wire
+    from protocol import wire
+    from protocol.keys import device_key
+    from service import migrations
     from service.settings import Settings
     from service.store import repository
     from service.store.db import make_engine, make_sessionmaker, session_scope
-    from service.transport import Ingestor, device_key
+    from service.transport import Ingestor
     from service.transport.zenoh_transport import CHANNEL_CAPACITY
 
     phones = phones_of(args.phones, 50)

@@ -9,8 +9,8 @@ memory, nothing lost. For ``--phones N --minutes M [--transport zenoh|http] [--b
 2. pace the phones like real ones: at every whole second ``t0 + k`` each phone sends its
    chunk ``seq = k`` (200 samples, 1 s at 200 Hz, stamps covering the second just ended,
    quiet noise around gravity) with the project's sender
-   (:class:`service.transport.zenoh_transport.ZenohSender` or
-   :class:`service.transport.http.HttpSender`), then the bench sleeps until the next
+   (:class:`protocol.zenoh_sender.ZenohSender` or
+   :class:`protocol.http_sender.HttpSender`), then the bench sleeps until the next
    second. Each chunk's send time is recorded (``time.time()`` just before the send call),
    and so is how late each second's batch started against its schedule (``send_lag``);
 3. commit time, measured without changing the service:
@@ -270,7 +270,7 @@ def second_of_frames(device_ids: list[str], seq: int, t_end_ns: int, rng: np.ran
     just in time, with the same noise (0.02 m/s^2 around gravity) and wire frames.
     """
     from pipeline.units import STANDARD_GRAVITY_M_S2
-    from service.wire import Frame, FrameKind
+    from protocol.wire import Frame, FrameKind
 
     acc = rng.normal(0.0, 0.02, size=(len(device_ids), SAMPLES_PER_CHUNK, 3))
     acc[:, :, 2] += STANDARD_GRAVITY_M_S2
@@ -284,7 +284,7 @@ def declare_publishers(sender, devices) -> None:
     An adapter over ``ZenohSender._publisher`` (private): otherwise the first second would
     also wait for 1,000 publishers to match the service's subscriber.
     """
-    from service.transport.base import CHUNK, device_key
+    from protocol.keys import CHUNK, device_key
 
     for d in devices:
         sender._publisher(device_key(d.building_id, d.floor, d.device_id, CHUNK))
@@ -399,11 +399,10 @@ def pace(seconds: int, t0: float, send_second, lag_s: np.ndarray, alive) -> None
 
 
 def run(args: argparse.Namespace) -> dict:
+    from protocol.http_sender import HttpSender
+    from protocol.senders import DeliveryError, DeviceRef
+    from protocol.zenoh_sender import ZenohSender
     from service.store.db import make_engine
-    from service.transport import DeviceRef
-    from service.transport.base import DeliveryError
-    from service.transport.http import HttpSender
-    from service.transport.zenoh_transport import ZenohSender
 
     mach = describe_machine()
     seconds = round(args.minutes * 60)

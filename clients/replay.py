@@ -26,7 +26,7 @@ For a CONTRACT §1-2 folder (``quaketag simulate`` writes them):
    go in one request;
 5. **confirm**: over HTTP every answer lists the stored seqs (the answer
    comes after commit); over zenoh (fire and forget) the replay polls each
-   device's ``status`` key (:mod:`service.transport.base`) until every seq is
+   device's ``status`` key (:mod:`protocol.keys`) until every seq is
    stored, resends what is missing once, and fails if anything is still
    missing, with the refusals the service reported.
 
@@ -48,8 +48,8 @@ import numpy as np
 
 from pipeline import contract, io
 from pipeline.units import NS_PER_S
-from service.transport import DeliveryError, DeviceRef, MemoryTransport, Sender, open_sender
-from service.wire import Frame, FrameKind
+from protocol.senders import DeliveryError, DeviceRef, Loopback, Sender, open_sender
+from protocol.wire import Frame, FrameKind
 
 SPEEDS = ("1", "max")
 CONFIRM_TIMEOUT_S = 30.0
@@ -241,7 +241,7 @@ def replay(
     noise_s: float = 10.0,
     batch_s: float = 5.0,
     max_samples: int = 10_000,
-    memory: MemoryTransport | None = None,
+    memory: Loopback | None = None,
     clock: Callable[[], float] = time.time,
     sleep: Callable[[float], None] = time.sleep,
     log: Callable[[str], None] = lambda _line: None,

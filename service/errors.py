@@ -1,66 +1,29 @@
-"""The service's exceptions and, in one place, their HTTP status codes.
+"""The service's exceptions and, in one place, their mapping to HTTP responses.
 
-Every error the service raises on purpose is a :class:`ServiceError`; its
-class fixes the HTTP status and a default machine-readable ``code``. The
-responses are always JSON ``{"detail": ..., "code": ...}`` (CONTRACT §5:
-``detail`` with a 4xx status for the caller's fault, never a 500 for bad
-input). :func:`install_exception_handlers` maps these, FastAPI's request
-validation errors, pydantic validation errors raised in handlers, database
-outages (503) and bugs (500, logged) to such responses; the same classes
-serve the zenoh transport, which logs and counts them instead.
-
-Bad input is also a ``ValueError`` (:class:`InvalidInput` and its children
-subclass it), as in the rest of quaketag.
+Every error the service raises on purpose is a :class:`~protocol.errors.ServiceError`;
+its class fixes the HTTP status and a default machine-readable ``code``. The base
+class and the refusals of bad data a phone can meet (``BadRequest``,
+``InvalidInput``, ``WireError``, ``WireFormatError``) are the protocol's
+(:mod:`protocol.errors`); the others are here. The responses are always JSON
+``{"detail": ..., "code": ...}`` (CONTRACT §5: ``detail`` with a 4xx status for
+the caller's fault, never a 500 for bad input). :func:`install_exception_handlers`
+maps these, FastAPI's request validation errors, pydantic validation errors
+raised in handlers, database outages (503) and bugs (500, logged) to such
+responses; the same classes serve the zenoh transport, which logs and counts
+them instead.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from protocol.errors import ServiceError, validation_details
 
 if TYPE_CHECKING:
     from fastapi import FastAPI
 
 log = logging.getLogger(__name__)
-
-
-class ServiceError(Exception):
-    """Base class: an HTTP status, a ``code`` and a ``detail`` (a sentence, or a list)."""
-
-    status_code = 500
-    code = "internal_error"
-
-    def __init__(
-        self,
-        detail: str | list[Any],
-        *,
-        code: str | None = None,
-        headers: Mapping[str, str] | None = None,
-    ) -> None:
-        super().__init__(detail if isinstance(detail, str) else str(detail))
-        self.detail = detail
-        if code is not None:
-            self.code = code
-        self.headers = dict(headers or {})
-
-    def body(self) -> dict[str, Any]:
-        """The JSON body of the HTTP response."""
-        return {"detail": self.detail, "code": self.code}
-
-
-class BadRequest(ServiceError):
-    """400: the request cannot be parsed (malformed JSON or binary frames)."""
-
-    status_code = 400
-    code = "bad_request"
-
-
-class InvalidInput(ServiceError, ValueError):
-    """422: the request parses but its content breaks a rule (NaN, lengths, ranges)."""
-
-    status_code = 422
-    code = "invalid_input"
 
 
 class Unauthorized(ServiceError):
@@ -124,40 +87,11 @@ class UnsupportedMediaType(ServiceError):
     code = "unsupported_media_type"
 
 
-class WireError(InvalidInput):
-    """422: a chunk or noise message breaks the wire format's rules (:mod:`service.wire`).
-
-    ``code`` names the rule: ``non_finite_sample``, ``axis_length_mismatch``,
-    ``stamps_not_increasing``, ``too_many_samples``, ``timestamp_out_of_range``, ...
-    """
-
-    code = "invalid_frame"
-
-
-class WireFormatError(WireError):
-    """400: bytes that are not a frame at all (bad magic, truncated, invalid JSON)."""
-
-    status_code = 400
-    code = "malformed_frame"
-
-
 class ServiceUnavailable(ServiceError):
     """503: the database (or another dependency) is down; retry later."""
 
     status_code = 503
     code = "unavailable"
-
-
-def validation_details(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """pydantic errors reduced to JSON-safe ``{loc, msg, type}``.
-
-    The rejected ``input`` is dropped on purpose: it may be NaN (not JSON) or a
-    megabyte of samples.
-    """
-    return [
-        {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type")}
-        for e in errors
-    ]
 
 
 def install_exception_handlers(app: FastAPI) -> None:

@@ -35,12 +35,13 @@ import time
 from concurrent.futures import Executor, ProcessPoolExecutor
 from typing import Any
 
+from protocol.zenoh_sender import zenoh_config
 from service import migrations
 from service.api.app import create_app
 from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.transport.base import Ingestor
-from service.transport.zenoh_transport import ZenohTransport, zenoh_config
+from service.transport.zenoh_transport import ZenohTransport
 from service.workers.assessment import pool_init, warm_up
 from service.workers.building import WorkerConfig
 from service.workers.manager import Workers

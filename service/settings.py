@@ -22,7 +22,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS, drift_limits
-from service.wire import HARD_MAX_FRAMES_PER_REQUEST, HARD_MAX_SAMPLES_PER_FRAME
+from protocol.wire import HARD_MAX_FRAMES_PER_REQUEST, HARD_MAX_SAMPLES_PER_FRAME
 
 DEV_ADMIN_KEY = "quaketag-dev-admin-key"
 """The admin key :func:`with_dev_admin_key` fills in when ``QUAKETAG_ADMIN_KEY`` is unset.

@@ -22,6 +22,7 @@ from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 from sqlalchemy import Engine
 
+from protocol.wire import ChunkBatchJSON, Frame, NoiseJSON
 from service import dashboard, migrations
 from service.api.routes import buildings, devices, events, exports, gaps, health, ingest
 from service.errors import PayloadTooLarge, install_exception_handlers
@@ -30,7 +31,6 @@ from service.settings import Settings
 from service.store.db import make_engine, make_sessionmaker
 from service.store.group_commit import GroupCommitter
 from service.store.models import Device
-from service.wire import ChunkBatchJSON, Frame, NoiseJSON
 
 log = logging.getLogger(__name__)
 

@@ -26,6 +26,7 @@ from service.errors import Unauthorized
 from service.settings import Settings
 from service.store import repository
 from service.store.models import Device
+from service.transport.checks import known_device
 
 admin_key_header = APIKeyHeader(
     name="X-Admin-Key",
@@ -94,10 +95,7 @@ def current_device(
     """The device whose bearer token the request carries; 401 when none or unknown."""
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise Unauthorized("an 'Authorization: Bearer <device token>' header is required")
-    device = repository.device_for_token(session, credentials.credentials)
-    if device is None:
-        raise Unauthorized("the device token is unknown or was rotated", code="invalid_token")
-    return device
+    return known_device(repository.device_for_token(session, credentials.credentials))
 
 
 AdminDep = Depends(require_admin)

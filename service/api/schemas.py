@@ -5,7 +5,7 @@ numbers must be JSON numbers (no ``"1.5"``, no ``true``), NaN and Infinity
 are refused, arrays have length caps. The one exception: a registered
 building or device document may carry a few fields the CONTRACT does not
 name, as its files do (:class:`_ContractDoc`). The ingest bodies are the wire
-format's models (:mod:`service.wire`), re-exported here for the OpenAPI
+format's models (:mod:`protocol.wire`), re-exported here for the OpenAPI
 schema. Times in responses are ISO-8601 UTC with milliseconds and ``Z``
 (CONTRACT §3).
 """
@@ -29,7 +29,7 @@ from pydantic import (
 
 from pipeline.calibration import Calibration
 from pipeline.contract import ID_PATTERN
-from service.wire import ChunkBatchJSON, ChunkJSON, NoiseJSON
+from protocol.wire import ChunkBatchJSON, ChunkJSON, NoiseJSON
 
 __all__ = [
     "AssessmentDoc",

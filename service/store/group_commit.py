@@ -44,11 +44,11 @@ from dataclasses import dataclass
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from protocol.wire import Frame
 from service.store import repository
 from service.store.db import session_scope
 from service.store.models import Device
 from service.store.repository import IngestReport
-from service.wire import Frame
 
 log = logging.getLogger(__name__)
 

@@ -35,7 +35,9 @@ from sqlalchemy.orm import Session
 from pipeline import contract
 from pipeline.tagging import TAGS
 from pipeline.times import iso_utc
-from service.errors import Conflict, Forbidden, InvalidInput, NotFound, ServiceUnavailable
+from protocol.errors import InvalidInput, WireError
+from protocol.wire import Frame, FrameKind
+from service.errors import Conflict, Forbidden, NotFound, ServiceUnavailable
 from service.store.models import (
     EVENT_STATUSES,
     Assessment,
@@ -47,7 +49,6 @@ from service.store.models import (
     NoiseProfile,
     utc_now,
 )
-from service.wire import Frame, FrameKind, WireError
 
 STORED_LOOKUP_BATCH = 500
 """Pairs (or token hashes) per query when a batch looks up what is stored."""

@@ -1,30 +1,15 @@
-"""What every transport shares: the key layout, the ingest path, and the two small interfaces.
+"""The server side of a message transport: the one ingest path and the small interface.
 
-Key expressions (zenoh keys; the memory transport uses the same strings)::
-
-    quaketag/v1/<building_id>/<floor>/<device_id>/chunk    one chunk frame (kind 1)
-    quaketag/v1/<building_id>/<floor>/<device_id>/noise    one noise frame (kind 2)
-    quaketag/v1/<building_id>/<floor>/<device_id>/status   query: what is stored
-
-The payload of ``chunk`` and ``noise`` is exactly one binary frame of
-:mod:`service.wire`; the attachment carries the device's token (UTF-8), the
-one ``POST /v1/devices`` returned. ``status`` is the acknowledgement of a
-fire-and-forget transport: a query with the token as attachment is answered
-with a JSON :meth:`Ingestor.status` document (stored seqs as ranges, whether a
-noise window is stored, the device's latest refusals).
-
-:class:`Ingestor` is the one ingest path of a message transport: token,
-key and frame checks, then :func:`service.store.repository.store_chunks` /
+:class:`Ingestor` is the one ingest path of a message transport (zenoh, memory):
+the checks of :mod:`service.transport.checks` on messages keyed as
+:mod:`protocol.keys` says, then :func:`service.store.repository.store_chunks` /
 ``store_noise`` and the app's ingest listeners, i.e. the same store calls and
 the same listener list as ``POST /v1/ingest/*``, so durability (committed
 before the listeners hear of it) and idempotency by ``(device_id, seq)`` are
-the HTTP path's.
+the HTTP path's. It also answers a device's ``status`` query.
 
-Server side a transport is a :class:`Source` (``start``/``close``) that hands
-each message to an :class:`Ingestor`; client side a :class:`Sender` that
-delivers frames of registered devices and confirms what was stored. The
-implementations are picked by name (:func:`service.transport.open_sender`):
-``memory`` (tests, no broker), ``zenoh``, ``http``.
+A transport's server side is a :class:`Source` (``start``/``close``) that hands
+each message to an :class:`Ingestor`; the client side is :mod:`protocol.senders`.
 """
 
 from __future__ import annotations
@@ -34,39 +19,32 @@ import math
 import threading
 import time
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from pipeline.contract import ID_PATTERN
-from service import wire
-from service.errors import (
-    BadRequest,
-    Forbidden,
-    PayloadTooLarge,
-    ServiceError,
-    ServiceUnavailable,
-    TooManyRequests,
-    Unauthorized,
-    WireError,
-)
+from protocol import wire
+from protocol.errors import BadRequest, ServiceError, WireError
+from protocol.keys import CHUNK, NOISE, DataKey, parse_key, seq_ranges
+from protocol.wire import Frame, FrameKind
+from service.errors import ServiceUnavailable
 from service.ratelimit import RateLimiter
 from service.settings import Settings
 from service.store import repository
 from service.store.db import is_storage_full, session_scope
 from service.store.models import Device
-from service.wire import Frame, FrameKind
+from service.transport.checks import (
+    MESSAGE_WORDING,
+    authorise,
+    check_frames,
+    check_rate,
+    check_size,
+)
 
 log = logging.getLogger(__name__)
-
-KEY_PREFIX = "quaketag/v1"
-CHUNK, NOISE, STATUS = "chunk", "noise", "status"
-CHUNK_SUBSCRIPTION = f"{KEY_PREFIX}/*/*/*/{CHUNK}"
-NOISE_SUBSCRIPTION = f"{KEY_PREFIX}/*/*/*/{NOISE}"
-STATUS_QUERYABLE = f"{KEY_PREFIX}/*/*/*/{STATUS}"
 
 REJECTIONS_KEPT = 32
 """Refusals remembered per device (in memory) for the ``status`` answer."""
@@ -84,44 +62,6 @@ KINDS = {CHUNK: FrameKind.CHUNK, NOISE: FrameKind.NOISE}
 
 
 @dataclass(frozen=True)
-class DataKey:
-    """A parsed key: ``quaketag/v1/<building_id>/<floor>/<device_id>/<what>``."""
-
-    building_id: str
-    floor: int
-    device_id: str
-    what: str
-
-    def __str__(self) -> str:
-        return device_key(self.building_id, self.floor, self.device_id, self.what)
-
-
-def device_key(building_id: str, floor: int, device_id: str, what: str) -> str:
-    """The key of one device's ``chunk``, ``noise`` or ``status``."""
-    if what not in (CHUNK, NOISE, STATUS):
-        raise ValueError(f"key suffix {what!r} is not one of chunk, noise, status")
-    return f"{KEY_PREFIX}/{building_id}/{int(floor)}/{device_id}/{what}"
-
-
-def parse_key(key: str) -> DataKey:
-    """Split a key; :class:`BadRequest` naming the part that is wrong."""
-    parts = str(key).split("/")
-    if len(parts) != 6 or "/".join(parts[:2]) != KEY_PREFIX:
-        raise BadRequest(
-            f"key {key!r} is not {KEY_PREFIX}/<building_id>/<floor>/<device_id>/<chunk|noise>",
-            code="bad_key",
-        )
-    _, _, building_id, floor, device_id, what = parts
-    if not ID_PATTERN.fullmatch(building_id) or not ID_PATTERN.fullmatch(device_id):
-        raise BadRequest(f"key {key!r}: ids must be [A-Za-z0-9._-]{{1,64}}", code="bad_key")
-    if not floor.isdigit() or len(floor) > 4:
-        raise BadRequest(f"key {key!r}: floor {floor!r} is not a number 0..9999", code="bad_key")
-    if what not in (CHUNK, NOISE, STATUS):
-        raise BadRequest(f"key {key!r}: suffix {what!r} is not chunk, noise or status")
-    return DataKey(building_id, int(floor), device_id, what)
-
-
-@dataclass(frozen=True)
 class DeviceInfo:
     """What the workers need of a device, copied out of the ORM row (safe across threads)."""
 
@@ -134,9 +74,6 @@ class DeviceInfo:
     def of(cls, device: Device) -> DeviceInfo:
         return cls(device.device_id, device.building_id, device.floor, device.nominal_rate_hz)
 
-
-DeviceT = TypeVar("DeviceT", Device, repository.TokenDevice)
-"""A device the checks read ``device_id``, ``building_id`` and ``floor`` of."""
 
 IngestNotify = Callable[[Device, Sequence[Frame]], None]
 """The app's ``notify_ingest``: called after commit with newly stored frames."""
@@ -158,25 +95,6 @@ class IngestOutcome:
     @property
     def ok(self) -> bool:
         return self.error is None and not self.conflicting
-
-
-def seq_ranges(seqs: Iterable[int]) -> list[list[int]]:
-    """Sorted seqs as inclusive ``[first, last]`` runs: ``[0, 1, 2, 5]`` -> ``[[0, 2], [5, 5]]``."""
-    runs: list[list[int]] = []
-    for seq in sorted(set(seqs)):
-        if runs and seq == runs[-1][1] + 1:
-            runs[-1][1] = seq
-        else:
-            runs.append([seq, seq])
-    return runs
-
-
-def expand_ranges(runs: Iterable[Sequence[int]]) -> set[int]:
-    """The inverse of :func:`seq_ranges`."""
-    out: set[int] = set()
-    for first, last in runs:
-        out.update(range(int(first), int(last) + 1))
-    return out
 
 
 @dataclass
@@ -260,7 +178,7 @@ class Ingestor:
         wait in the batch for :meth:`store_checked`. Each message gets the checks, in the
         order, and the outcome it would get alone: size, key, token and rate per message
         (:meth:`_admit`), then the frames of all that passed decoded together
-        (:func:`service.wire.decode_many`; ``python -m bench.ingest_stages`` measures what
+        (:func:`protocol.wire.decode_many`; ``python -m bench.ingest_stages`` measures what
         that saves), then kind, device and stamps
         (:meth:`_check_frame`, against the server's clock as read once per batch);
         refusals are recorded in the order received. The chunks' payload hashes are
@@ -362,10 +280,9 @@ class Ingestor:
         devices: dict[str, repository.TokenDevice],
     ) -> tuple[repository.TokenDevice, FrameKind]:
         """The checks of one message before its frame is decoded, in order: size, key,
-        token, rate; the token's device and the kind of frame the key takes."""
-        limit = self.settings.max_request_bytes
-        if len(payload) > limit:
-            raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {limit} bytes")
+        token, rate (:mod:`service.transport.checks`); the token's device and the kind of
+        frame the key takes."""
+        check_size(len(payload), self.settings.max_request_bytes)
         where = self._keys.get(key)
         if where is None:
             where = self._keys[key] = parse_key(key)
@@ -374,16 +291,9 @@ class Ingestor:
         if where.what not in KINDS:
             raise BadRequest(f"key {key!r}: data goes to .../chunk or .../noise", code="bad_key")
         kind = KINDS[where.what]
-        device = self._authorise(where, token, devices.get(token) if token else None)
+        device = authorise(where, token, devices.get(token) if token else None)
         if kind is FrameKind.CHUNK and self.limiter is not None:
-            wait_s = self.limiter.take(device.token_hash)
-            if wait_s is not None:
-                raise TooManyRequests(
-                    f"device {device.device_id!r} is over its ingest rate of "
-                    f"{self.limiter.rate:g} chunks/s (burst {self.limiter.burst:g}); chunk "
-                    "refused, send it again later",
-                    retry_after_s=self.limiter.retry_after_header(wait_s),
-                )
+            check_rate(self.limiter, device, 1, MESSAGE_WORDING)
         return device, kind
 
     def _check_frame(
@@ -394,26 +304,10 @@ class Ingestor:
         frame: Frame,
         now_ns: int,
     ) -> None:
-        """The checks of a decoded frame, in order: its kind is the key's, it names the
-        token's device, its stamps are in range (``now_ns``: the server's clock)."""
+        """The checks of a decoded frame (:func:`~service.transport.checks.check_frames`:
+        kind, device, stamps against the server's clock ``now_ns``)."""
         outcome.seq = frame.seq if frame.kind is FrameKind.CHUNK else None
-        if frame.kind is not kind:
-            raise WireError(
-                f"a {frame.kind.name.lower()} frame was published on a {outcome.kind} key",
-                code="bad_kind",
-            )
-        if frame.device_id != device.device_id:
-            raise Forbidden(
-                f"frame names device {frame.device_id!r}; the key and token are for "
-                f"{device.device_id!r}",
-                code="device_mismatch",
-            )
-        wire.check_stamp_range(
-            [frame],
-            now_ns=now_ns,
-            max_future_skew_s=self.settings.max_future_skew_s,
-            max_past_age_s=self.settings.max_past_age_s,
-        )
+        check_frames([frame], kind, device.device_id, self.settings, now_ns, MESSAGE_WORDING)
 
     def _store(
         self,
@@ -459,21 +353,6 @@ class Ingestor:
         outcome.error = exc
         self._refused(outcome, exc)
 
-    def _authorise(self, where: DataKey, token: str | None, device: DeviceT | None) -> DeviceT:
-        """The token's device (``device``, looked up by the caller), which must be the key's."""
-        if not token:
-            raise Unauthorized("the attachment must carry the device token", code="missing_token")
-        if device is None:
-            raise Unauthorized("the device token is unknown or was rotated", code="invalid_token")
-        registered = (device.building_id, device.floor, device.device_id)
-        if registered != (where.building_id, where.floor, where.device_id):
-            raise Forbidden(
-                f"key {where} does not match the token's device "
-                f"({device.building_id}/{device.floor}/{device.device_id})",
-                code="key_mismatch",
-            )
-        return device
-
     def _refused(self, outcome: IngestOutcome, exc: ServiceError) -> None:
         now = time.monotonic()
         with self._lock:
@@ -511,7 +390,7 @@ class Ingestor:
         where = parse_key(key)
         try:
             with session_scope(self.sessions) as session:
-                device = self._authorise(
+                device = authorise(
                     where, token, repository.device_for_token(session, token) if token else None
                 )
                 seqs = repository.stored_seqs(session, device.device_id)
@@ -548,37 +427,5 @@ class Source(Protocol):
     """Server side of a message transport: delivers messages to an :class:`Ingestor`."""
 
     def start(self) -> None: ...
-
-    def close(self) -> None: ...
-
-
-@dataclass(frozen=True)
-class DeviceRef:
-    """A registered device as a sender knows it: where it is and its token."""
-
-    device_id: str
-    building_id: str
-    floor: int
-    token: str
-
-
-class DeliveryError(RuntimeError):
-    """A sender could not get data accepted; the message says what and why."""
-
-
-class Sender(Protocol):
-    """Client side of a transport: what the replay needs."""
-
-    def send_noise(self, device: DeviceRef, frame: Frame) -> None: ...
-
-    def send_chunks(self, device: DeviceRef, frames: Sequence[Frame]) -> None: ...
-
-    def confirm(self, device: DeviceRef, seqs: set[int], *, timeout_s: float) -> set[int]:
-        """The seqs of ``seqs`` not (yet) stored after waiting up to ``timeout_s``."""
-        ...
-
-    def refusals(self, device: DeviceRef) -> list[dict]:
-        """The device's latest refusals the service reported (``{kind, code, detail}``)."""
-        ...
 
     def close(self) -> None: ...

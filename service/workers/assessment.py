@@ -30,8 +30,8 @@ from sqlalchemy.orm import Session
 
 from pipeline import io
 from pipeline.units import NS_PER_S
+from protocol.wire import decode_payload
 from service.store import repository
-from service.wire import decode_payload
 
 
 def load_reading(

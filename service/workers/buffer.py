@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.units import NS_PER_S
+from protocol.wire import Frame
 from service.transport.base import DeviceInfo
-from service.wire import Frame
 from service.workers.detector import StaLta, Trigger, process_many
 
 MAX_PENDING_CHUNKS = 64

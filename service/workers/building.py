@@ -42,9 +42,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
 from pipeline.units import NS_PER_S
+from protocol.wire import Frame
 from service.settings import Settings
 from service.transport.base import DeviceInfo
-from service.wire import Frame
 from service.workers.buffer import DetectionBatch, DeviceStream
 from service.workers.coincidence import Interval, coincidences, qualifies
 from service.workers.detector import StaLta

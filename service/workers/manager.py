@@ -59,11 +59,11 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from pipeline.units import NS_PER_S
+from protocol.wire import Frame, FrameKind
 from service.store import repository
 from service.store.db import session_scope
 from service.store.models import Device, utc_now
 from service.transport.base import DeviceInfo
-from service.wire import Frame, FrameKind
 from service.workers import recovery
 from service.workers.assessment import devices_on_probation, load_reading, run_chain
 from service.workers.buffer import DetectionBatch

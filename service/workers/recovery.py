@@ -37,9 +37,9 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from pipeline.units import NS_PER_S
+from protocol.wire import Frame
 from service.store import repository
 from service.store.models import Chunk, Device, Event
-from service.wire import Frame
 from service.workers.building import WorkerConfig
 
 UNFINISHED = ("open", "closed")

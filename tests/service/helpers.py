@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import wire
+from protocol import wire
 
 with warnings.catch_warnings():
     # starlette's TestClient asks for httpx2; httpx is what the project installs

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from service import wire
+from protocol import wire
 from service.api.app import BodySizeLimit
 from service.store import repository
 from service.store.models import Chunk, NoiseProfile

@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 import pytest
 from sqlalchemy import func, select
 
-from service import wire
+from protocol import wire
 from service.store import repository
 from service.store.models import Assessment, Event
 from tests.service.helpers import BUILDING, TestClient, admin

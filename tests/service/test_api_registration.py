@@ -8,8 +8,8 @@ import json
 import pytest
 from sqlalchemy import func, select
 
+from protocol.wire import frame_to_json
 from service.store.models import Building, Device
-from service.wire import frame_to_json
 from tests.service.helpers import BUILDING, admin, bearer, device_doc, make_frame, register
 
 CALIBRATION = {
@@ -212,7 +212,7 @@ def test_a_registered_calibration_is_applied_to_the_devices_data(client, session
     """Seed Eq. 3-12 per axis on what the worker hands the chain; others untouched."""
     import numpy as np
 
-    from service import wire
+    from protocol import wire
     from service.store.db import session_scope
     from service.workers.assessment import load_reading
     from tests.service.helpers import T0_NS

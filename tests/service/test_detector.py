@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from protocol.wire import Frame, FrameKind
 from service.transport.base import DeviceInfo
-from service.wire import Frame, FrameKind
 from service.workers import detector as detector_module
 from service.workers.buffer import MAX_PENDING_CHUNKS, DetectionBatch, DeviceStream
 from service.workers.detector import StaLta, process_many

@@ -54,15 +54,17 @@ from clients.replay import (
 )
 from clients.replay import register as register_phones
 from pipeline import resample
-from service import wire
+from protocol import wire
+from protocol.http_sender import HttpSender, backoff_s
+from protocol.senders import DeliveryError, DeviceRef
+from protocol.zenoh_sender import ZenohSender, zenoh_config
 from service.api.app import create_app
 from service.demo import free_port
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.store.models import Assessment, Chunk, Event
-from service.transport import DeliveryError, DeviceRef, Ingestor
-from service.transport.http import HttpSender, backoff_s
-from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
+from service.transport import Ingestor
+from service.transport.zenoh_transport import ZenohTransport
 from service.workers import Workers
 from service.workers.assessment import load_reading
 from service.workers.owned import OwnedWorkers, StorePoller

@@ -45,11 +45,13 @@ import psycopg
 import pytest
 from sqlalchemy import event, text
 
-from service import migrations, wire
+from protocol import wire
+from protocol.keys import device_key
+from service import migrations
 from service.api.app import create_app
 from service.settings import Settings
 from service.store.db import is_storage_full, make_engine, make_sessionmaker, storage_alarm
-from service.transport import Ingestor, device_key
+from service.transport import Ingestor
 from tests.service.helpers import ADMIN_KEY, REPO, TestClient, bearer, make_frame, register
 
 DEVICE = "b17-f1-p01"
@@ -301,7 +303,7 @@ if synchronous != "FULL":  # the contrast of C6 only: the service runs FULL
     db.SQLITE_PRAGMAS = tuple(
         p.replace("synchronous=FULL", f"synchronous={synchronous}") for p in db.SQLITE_PRAGMAS
     )
-from service import wire
+from protocol import wire
 from service.api.app import create_app
 from service.settings import Settings
 from tests.service.helpers import TestClient, make_frame

@@ -5,7 +5,7 @@ stamps that step back, corrupted header fields, trailing bytes), sent with a VAL
 on the right key so that it reaches past authentication into the frame checks. The zenoh
 subscriber's :class:`service.transport.base.Ingestor` must refuse every one without raising,
 and nothing may be stored. The HTTP ingest endpoint runs the same binary and JSON decoders
-(:func:`service.wire.decode_frames`, :func:`service.wire.decode_json_chunks`): 10^5 through
+(:func:`protocol.wire.decode_frames`, :func:`protocol.wire.decode_json_chunks`): 10^5 through
 the decoders directly, and 2,000 through the endpoint itself (an HTTP round trip costs ~1 ms,
 10^5 would take minutes in CI).
 """
@@ -18,12 +18,13 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from service import wire
-from service.errors import ServiceError
+from protocol import wire
+from protocol.errors import ServiceError
+from protocol.keys import device_key
 from service.store import repository
 from service.store.db import session_scope
 from service.store.models import Chunk, NoiseProfile
-from service.transport.base import Ingestor, device_key
+from service.transport.base import Ingestor
 from tests.service.helpers import BUILDING, bearer, device_doc, make_frame
 
 N_PAYLOADS = 100_000

@@ -16,7 +16,7 @@ import httpx
 import pytest
 from sqlalchemy import event
 
-from service import wire
+from protocol import wire
 from service.errors import Forbidden
 from service.store import repository
 from service.store.db import session_scope

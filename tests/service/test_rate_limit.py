@@ -62,8 +62,8 @@ def test_over_the_rate_a_device_gets_429_and_nothing_is_stored(app, client, sess
 def test_the_http_sender_waits_out_a_429_and_resends():
     import httpx
 
-    from service.transport.base import DeviceRef
-    from service.transport.http import HttpSender
+    from protocol.http_sender import HttpSender
+    from protocol.senders import DeviceRef
 
     answers = [
         httpx.Response(429, headers={"Retry-After": "0"}, json={"detail": "slow down"}),

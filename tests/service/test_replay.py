@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from clients.replay import ReplayError, chunk_frames, noise_frame, replay, to_ns
+from protocol.wire import decode_frame, decode_payload
 from service.demo import free_port
 from service.serve import Service
 from service.settings import Settings
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.transport import MemoryTransport
-from service.wire import decode_frame, decode_payload
 from tests.service.helpers import ADMIN_KEY, BUILDING, device_doc
 
 S = 1_000_000_000

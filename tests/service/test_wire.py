@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service import wire
-from service.errors import WireError, WireFormatError
+from protocol import wire
+from protocol.errors import WireError, WireFormatError
+from service.transport.checks import check_stamp_range
 from tests.service.helpers import T0_NS, make_frame
 
 device_ids = st.from_regex(r"\A[A-Za-z0-9._-]{1,64}\Z")
@@ -244,15 +245,15 @@ def test_json_limits():
 
 def test_stamp_range():
     frame = make_frame("d1", 0, n=3, t0_ns=T0_NS)  # last stamp T0 + 10 ms
-    wire.check_stamp_range([frame], now_ns=T0_NS, max_future_skew_s=0.011)
+    check_stamp_range([frame], now_ns=T0_NS, max_future_skew_s=0.011)
     with pytest.raises(WireError, match="ahead of the server's clock") as info:
-        wire.check_stamp_range([frame], now_ns=T0_NS, max_future_skew_s=0.009)
+        check_stamp_range([frame], now_ns=T0_NS, max_future_skew_s=0.009)
     assert info.value.code == "timestamp_out_of_range"
-    wire.check_stamp_range([frame], now_ns=T0_NS - 10**12, max_future_skew_s=None)
+    check_stamp_range([frame], now_ns=T0_NS - 10**12, max_future_skew_s=None)
     with pytest.raises(WireError, match="in the past"):
-        wire.check_stamp_range(
+        check_stamp_range(
             [frame], now_ns=T0_NS + 10 * 10**9, max_future_skew_s=None, max_past_age_s=5.0
         )
     old = make_frame("d1", 0, n=3, t0_ns=946_684_799 * 10**9)  # 1999-12-31T23:59:59Z
     with pytest.raises(WireError, match="before 2000-01-01"):
-        wire.check_stamp_range([old], now_ns=T0_NS, max_future_skew_s=None)
+        check_stamp_range([old], now_ns=T0_NS, max_future_skew_s=None)

@@ -14,8 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service import wire
-from service.errors import WireError
+from protocol import wire
+from protocol.errors import WireError
+from protocol.wire import binary
 from tests.service.helpers import T0_NS
 
 N_SAMPLES = 20
@@ -124,14 +125,14 @@ def test_an_unexpected_value_error_refuses_its_buffer_only(monkeypatch):
     def decode_frame(buf, *, max_samples):
         raise ValueError("numpy said no")
 
-    monkeypatch.setattr(wire, "decode_frame", decode_frame)
+    monkeypatch.setattr(binary, "decode_frame", decode_frame)  # where decode_many finds it
     got = wire.decode_many([good, odd])
     assert isinstance(got[0], wire.Frame)
     assert isinstance(got[1], WireError) and got[1].detail == "numpy said no"
 
 
 def test_a_device_id_with_a_final_newline_is_refused_by_both_decoders():
-    from service.transport.base import parse_key
+    from protocol.keys import parse_key
 
     buf = wire.encode_frame(good_frame("b17-f2-p03", 0))
     # same length: "b17-f2-p03" -> "b17-f2-p0\n"
@@ -153,7 +154,7 @@ def test_a_failure_of_the_batch_path_falls_back_to_one_by_one(monkeypatch, caplo
         out[rows[0]] = "half-done"  # what a bug might leave behind
         raise IndexError("a bug")
 
-    monkeypatch.setattr(wire, "_decode_rows", broken)
+    monkeypatch.setattr(binary, "_decode_rows", broken)
     got = wire.decode_many(bufs)
     for buf, frame in zip(bufs, got, strict=True):
         assert_same(frame, reference(buf, wire.HARD_MAX_SAMPLES_PER_FRAME))

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from service import wire
+from protocol import wire
+from protocol.keys import device_key
 from service.store import repository
 from service.store.db import session_scope
 from service.store.models import Assessment, Device, Event
-from service.transport import Ingestor, MemoryTransport, device_key
+from service.transport import Ingestor, MemoryTransport
 from service.workers import WorkerConfig, Workers
 from service.workers.assessment import devices_on_probation
 from tests.service.helpers import BUILDING, T0_NS, device_doc

@@ -15,13 +15,16 @@ import time
 import pytest
 from sqlalchemy.exc import OperationalError
 
-from service import wire
+from protocol import wire
+from protocol.keys import device_key
+from protocol.senders import DeliveryError, DeviceRef
+from protocol.zenoh_sender import ZenohSender, zenoh_config
 from service.demo import free_port
 from service.ratelimit import RateLimiter
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
-from service.transport import DeliveryError, DeviceRef, Ingestor, device_key
-from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
+from service.transport import Ingestor
+from service.transport.zenoh_transport import ZenohTransport
 from tests.service.helpers import BUILDING, device_doc, make_frame
 
 WAIT_S = 10.0

@@ -9,10 +9,11 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, Response
 
 from pipeline.contract import ID_PATTERN
+from protocol.errors import InvalidInput
 from service.api.deps import SessionDep, SettingsDep
 from service.api.routes.devices import THROTTLED, EnrollmentDep
 from service.api.schemas import AssessmentDoc, AssessmentRecord, BuildingIn, BuildingOut, Tag
-from service.errors import InvalidInput, NotFound
+from service.errors import NotFound
 from service.store import repository
 from service.store.models import Assessment, Building
 

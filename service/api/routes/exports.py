@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 
 from pipeline.times import iso_utc
 from pipeline.units import NS_PER_S
+from protocol.errors import InvalidInput
 from service import exports
 from service.api.deps import SessionDep
 from service.api.routes.buildings import (
@@ -27,7 +28,7 @@ from service.api.routes.buildings import (
     time_window,
 )
 from service.api.schemas import Tag
-from service.errors import InvalidInput, NotFound
+from service.errors import NotFound
 from service.store import repository
 from service.store.models import Assessment, Building, Event
 

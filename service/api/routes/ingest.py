@@ -1,11 +1,12 @@
 """``/v1/ingest``: chunks and pre-event noise from registered phones (bearer token).
 
 Both endpoints read JSON (``application/json``) or binary frames
-(``application/vnd.quaketag.frames``), the wire format of :mod:`service.wire`.
-A request is checked whole before anything is stored: one bad chunk (NaN,
-stamps not increasing, lengths that do not match, too many samples, stamps
-out of range, another device's id) refuses the request with a 4xx and
-stores nothing. Chunks that pass are stored once per ``(device_id, seq)``
+(``application/vnd.quaketag.frames``), the wire format of :mod:`protocol.wire`.
+A request is checked whole before anything is stored
+(:mod:`service.transport.checks`, the checks zenoh ingest runs too): one bad
+chunk (NaN, stamps not increasing, lengths that do not match, too many
+samples, stamps out of range, another device's id) refuses the request with
+a 4xx and stores nothing. Chunks that pass are stored once per ``(device_id, seq)``
 and committed before the answer; the answer says which were new, which
 were identical resends, and which conflicted with a stored payload.
 
@@ -27,18 +28,19 @@ from fastapi import APIRouter, Header, Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
-from service import wire
+from protocol import wire
+from protocol.keys import HTTP_CHUNKS_PATH, HTTP_NOISE_PATH
+from protocol.wire import Frame, FrameKind
 from service.api.deps import BodyDep, DeviceDep, NowNsDep, SessionDep, SettingsDep
 from service.api.schemas import IngestResult, NoiseResult, RejectedSeq
-from service.errors import Forbidden, TooManyRequests, UnsupportedMediaType, WireError
-from service.ratelimit import RateLimiter
+from service.errors import UnsupportedMediaType
 from service.settings import Settings
 from service.store import repository
 from service.store.group_commit import GroupCommitter
 from service.store.models import Device
-from service.wire import Frame, FrameKind
+from service.transport.checks import HTTP_WORDING, check_frames, check_rate
 
-router = APIRouter(prefix="/v1/ingest", tags=["ingest"])
+router = APIRouter(tags=["ingest"])
 
 JSON_MEDIA_TYPE = "application/json"
 
@@ -77,39 +79,17 @@ def _media_type(content_type: str | None) -> str:
     return media
 
 
-def _check_frames(
-    frames: Sequence[Frame], kind: FrameKind, device: Device, settings: Settings, now_ns: int
+def _checked(
+    request: Request,
+    frames: Sequence[Frame],
+    kind: FrameKind,
+    device: Device,
+    settings: Settings,
+    now_ns: int,
 ) -> None:
-    for frame in frames:
-        if frame.kind is not kind:
-            raise WireError(
-                f"frame seq {frame.seq} is a {frame.kind.name.lower()}; "
-                f"this endpoint takes {kind.name.lower()} frames",
-                code="bad_kind",
-            )
-        if frame.device_id != device.device_id:
-            raise Forbidden(
-                f"data names device {frame.device_id!r}; the token is for {device.device_id!r}",
-                code="device_mismatch",
-            )
-    wire.check_stamp_range(
-        frames,
-        now_ns=now_ns,
-        max_future_skew_s=settings.max_future_skew_s,
-        max_past_age_s=settings.max_past_age_s,
-    )
-
-
-def _rate_limit(request: Request, device: Device, n_chunks: int) -> None:
-    """429 with Retry-After when the device's token is over its rate (nothing is stored)."""
-    limiter: RateLimiter = request.app.state.rate_limiter
-    wait_s = limiter.take(device.token_hash, n_chunks)
-    if wait_s is not None:
-        raise TooManyRequests(
-            f"device {device.device_id!r} is over its ingest rate of "
-            f"{limiter.rate:g} chunks/s (burst {limiter.burst:g}); {n_chunks} chunk(s) refused",
-            retry_after_s=limiter.retry_after_header(wait_s),
-        )
+    """Every frame's checks, then the device's rate for them (:mod:`service.transport.checks`)."""
+    check_frames(frames, kind, device.device_id, settings, now_ns, HTTP_WORDING)
+    check_rate(request.app.state.rate_limiter, device, len(frames), HTTP_WORDING)
 
 
 def _notify(request: Request, device: Device, frames: Sequence[Frame]) -> None:
@@ -118,7 +98,7 @@ def _notify(request: Request, device: Device, frames: Sequence[Frame]) -> None:
 
 
 @router.post(
-    "/chunks",
+    HTTP_CHUNKS_PATH,
     response_model=IngestResult,
     summary="A batch of chunks of one device (JSON or binary frames)",
     description=(
@@ -179,15 +159,14 @@ def _checked_chunks(
             max_samples=settings.max_samples_per_chunk,
             max_frames=settings.max_chunks_per_request,
         )
-    _check_frames(frames, FrameKind.CHUNK, device, settings, now_ns)
-    _rate_limit(request, device, len(frames))
+    _checked(request, frames, FrameKind.CHUNK, device, settings, now_ns)
     for frame in frames:
         frame.payload_sha256()
     return list(frames)
 
 
 @router.post(
-    "/noise",
+    HTTP_NOISE_PATH,
     response_model=NoiseResult,
     status_code=201,
     summary="A pre-event stationary noise window of one device (JSON or one binary frame)",
@@ -195,7 +174,7 @@ def _checked_chunks(
         "The raw window of the phone lying still before any shaking (seed §5.2.1); the "
         "service keeps it with per-axis mean and standard deviation. A newer window "
         "replaces an older one as the device's profile.\n\nWire format: see "
-        "`POST /v1/ingest/chunks`; here one frame of kind 2."
+        f"`POST {HTTP_CHUNKS_PATH}`; here one frame of kind 2."
     ),
     openapi_extra=_body_doc("NoiseJSON", "one noise frame (kind 2)"),
     responses=_ERRORS,
@@ -213,8 +192,7 @@ def ingest_noise(
         frame = wire.decode_json_noise(body, max_samples=settings.max_noise_samples)
     else:
         frame = wire.decode_frame(body, max_samples=settings.max_noise_samples)
-    _check_frames([frame], FrameKind.NOISE, device, settings, now_ns)
-    _rate_limit(request, device, 1)
+    _checked(request, [frame], FrameKind.NOISE, device, settings, now_ns)
     profile = repository.store_noise(session, device.device_id, frame)
     _notify(request, device, [frame])
     return NoiseResult(

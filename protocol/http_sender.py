@@ -1,6 +1,6 @@
 """The HTTP sender: ``POST /v1/ingest/noise`` and ``/v1/ingest/chunks`` with binary frames.
 
-The server side of HTTP is the REST API itself (:mod:`service.api.routes.ingest`).
+The server side of HTTP is the service's REST API (``service.api.routes.ingest``).
 Every request is answered after commit, so the answer is the acknowledgement:
 a chunk the service listed as ``accepted`` or ``duplicate`` is stored. A 4xx
 answer raises :class:`DeliveryError` with the service's ``detail``; a 429 (the
@@ -27,9 +27,10 @@ from collections.abc import Callable, Sequence
 
 import httpx
 
-from service import wire
-from service.transport.base import DeliveryError, DeviceRef
-from service.wire import Frame
+from protocol import wire
+from protocol.keys import HTTP_CHUNKS_PATH, HTTP_NOISE_PATH, bearer_header
+from protocol.senders import DeliveryError, DeviceRef
+from protocol.wire import Frame
 
 RETRY_BUDGET_S = 60.0
 """Default of ``HttpSender(retry_budget_s=)``: seconds from a request's first attempt within
@@ -82,7 +83,7 @@ class HttpSender:
         self._stored: dict[str, set[int]] = {}
 
     def _post(self, path: str, device: DeviceRef, body: bytes) -> dict:
-        headers = {"Authorization": f"Bearer {device.token}", "Content-Type": wire.MEDIA_TYPE}
+        headers = {**bearer_header(device.token), "Content-Type": wire.MEDIA_TYPE}
         attempt = limited = 0
         deadline = self.clock() + self.retry_budget_s
         while True:
@@ -121,13 +122,13 @@ class HttpSender:
         return response.json()
 
     def send_noise(self, device: DeviceRef, frame: Frame) -> None:
-        self._post("/v1/ingest/noise", device, wire.encode_frame(frame))
+        self._post(HTTP_NOISE_PATH, device, wire.encode_frame(frame))
 
     def send_chunks(self, device: DeviceRef, frames: Sequence[Frame]) -> None:
         stored = self._stored.setdefault(device.device_id, set())
         for i in range(0, len(frames), self.batch):
             part = frames[i : i + self.batch]
-            answer = self._post("/v1/ingest/chunks", device, wire.encode_frames(part))
+            answer = self._post(HTTP_CHUNKS_PATH, device, wire.encode_frames(part))
             if answer.get("rejected"):
                 raise DeliveryError(
                     f"{device.device_id}: chunks stored earlier with another payload ("
