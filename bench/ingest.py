@@ -2,7 +2,7 @@
 
 For ``--transport zenoh`` or ``http`` and ``--phones N --seconds T``:
 
-1. start ``quaketag serve`` as a subprocess (``python -m service.cli serve``) on free ports,
+1. start ``quaketag serve`` as a subprocess (``python -m cli serve``) on free ports,
    SQLite in a temporary folder by default or ``--database-url`` (PostgreSQL in a fresh
    schema the bench creates and drops). The per-device HTTP rate limit is turned off for
    the run (``QUAKETAG_INGEST_RATE_CHUNKS_PER_S=0``), and so is the registration limit
@@ -239,7 +239,7 @@ def serve(
     cmd = [
         PYTHON,
         "-m",
-        "service.cli",
+        "cli",
         "api" if with_worker else command,
         "--port",
         str(port),
@@ -256,7 +256,7 @@ def serve(
         commands = [cmd]
         if with_worker:  # after the api: it migrates the database on start
             url = database_url or f"sqlite:///{data_dir}/quaketag.db"
-            worker = [PYTHON, "-m", "service.cli", "worker", "--database-url", url]
+            worker = [PYTHON, "-m", "cli", "worker", "--database-url", url]
             procs.append(_started(worker, env, data_dir / "worker.log", "polling the store"))
             commands.append(worker)
         yield {

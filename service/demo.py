@@ -82,7 +82,7 @@ def run_demo(folder: Path, simulate) -> int:
     command = [
         sys.executable,
         "-m",
-        "service.cli",
+        "cli",
         "serve",
         "--port",
         str(http_port),

@@ -107,7 +107,7 @@ def test_the_scale_out_topology_runs_an_api_and_a_worker_on_one_store(tmp_path, 
     # the api and the worker, each measured; together the run's serve CPU
     assert len(run["serve_cpu_s_by_process"]) == 2
     assert sum(run["serve_cpu_s_by_process"]) == pytest.approx(run["serve_cpu_s_to_idle"], abs=0.02)
-    assert " & python -m service.cli worker --database-url sqlite:///" in run["serve_command"]
+    assert " & python -m cli worker --database-url sqlite:///" in run["serve_command"]
 
 
 def test_repeated_runs_keep_the_median_ratio_and_any_loss_fails_the_target():

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
 from pipeline import chain, drift
 from pipeline.chain import CONFIG_VERSION, assess_folder, merge_config, slip_mask_rows
 from pipeline.io import read_recording
-from service.cli import main
 
 BUILDING = {
     "building_id": "c3",

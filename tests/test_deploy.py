@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from service.cli import build_parser
+from cli.main import build_parser
 from service.settings import Settings
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"

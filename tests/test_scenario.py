@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
 from pipeline.contract import validate_folder
-from service.cli import main
 
 BUILDING = {
     "building_id": "t2",

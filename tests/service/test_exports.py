@@ -9,10 +9,10 @@ import numpy as np
 import obspy
 import pytest
 
+from cli.main import main
 from service import exports
 from service.api.app import create_app
 from service.api.routes.exports import get_floor_records_source
-from service.cli import main
 from service.store import repository
 from tests.service.helpers import BUILDING, admin
 from tests.service.live_server import LiveServer

@@ -104,7 +104,7 @@ if os.environ.get("FAULT_EXIT_IN_RESULT_TX"):
             print("fault: exiting inside the result transaction", flush=True)
             os._exit(9)
 
-from service.cli import main
+from cli.main import main
 sys.exit(main(["serve", "--host", "127.0.0.1", "--port", sys.argv[1]]))
 """
 """``quaketag serve`` on a port, with the C2 fault when ``FAULT_EXIT_IN_RESULT_TX`` is set."""

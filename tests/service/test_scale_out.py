@@ -2,7 +2,7 @@
 
 The commands and ``QUAKETAG_*`` environment of ``deploy/docker-compose.yml``
 are read from the file and mapped to this machine (``quaketag`` -> this
-interpreter's ``python -m service.cli``, container host names -> loopback
+interpreter's ``python -m cli``, container host names -> loopback
 ports, the database -> a fresh schema of the test PostgreSQL; the router runs
 ``deploy/zenoh-router.json5`` in zenoh-python with its listen endpoint moved
 to a free loopback port). Two things differ from the file, on purpose:
@@ -134,7 +134,7 @@ def local_command(service: dict, port: int | None = None) -> list[str]:
     args = [a if a != "0.0.0.0" else "127.0.0.1" for a in command[1:]]
     if port is not None:
         args[args.index("--port") + 1] = str(port)
-    return [sys.executable, "-m", "service.cli", *args]
+    return [sys.executable, "-m", "cli", *args]
 
 
 @pytest.fixture

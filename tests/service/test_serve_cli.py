@@ -14,7 +14,7 @@ from service.demo import free_port, wait_ready
 from service.settings import DEV_ADMIN_KEY
 from tests.service.helpers import BUILDING, device_doc
 
-CLI = [sys.executable, "-m", "service.cli"]
+CLI = [sys.executable, "-m", "cli"]
 
 
 def small_folder(tmp_path):

@@ -1,0 +1,1 @@
+"""The ``quaketag`` command line (:mod:`cli.main`): the pipeline's commands and the service's."""
