@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
 from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
 from pipeline import consensus, drift, uncertainty
@@ -14,7 +15,6 @@ from pipeline.displacement import Integration, floor_displacements
 from pipeline.io import read_recording
 from pipeline.preprocess import slip_mask_rows
 from pipeline.tagging import contested_floors, placard
-from service.cli import main
 
 BUILDING = {
     "building_id": "c3",
