@@ -9,7 +9,7 @@ its peak RSS is its own):
 2. :func:`pipeline.chain.assess`, whose ``provenance.timings_s`` gives the wall time of
    every step (stamps, denoise, slip, sync, fuse, integrate, drift);
 3. write the assessment and its event in one transaction to a fresh SQLite store
-   (:func:`service.store.repository.save_assessment`), as a worker does at the event's end.
+   (:func:`service.store.assessments.save_assessment`), as a worker does at the event's end.
 
 Best of 3 runs per building (the first also warms torch and the imports, reported apart),
 and the child's peak RSS. Then one banded MDTW of ``pipeline.sync.dtw`` against
@@ -76,8 +76,10 @@ t0 = time.perf_counter()
 from pipeline.chain import assess
 from pipeline.io import read_folder
 from service import migrations
-from service.store import repository
+from service.store.assessments import save_assessment
+from service.store.buildings import register_building
 from service.store.db import make_engine, make_sessionmaker
+from service.store.transactions import unit_of_work
 import_s = time.perf_counter() - t0
 runs = []
 with tempfile.TemporaryDirectory() as tmp:
@@ -90,11 +92,11 @@ with tempfile.TemporaryDirectory() as tmp:
         t1 = time.perf_counter()
         result = assess(reading)
         t2 = time.perf_counter()
-        with sessions() as session:
+        with sessions() as session, unit_of_work(session):
             if k == 0:
                 doc = json.loads((folder / "building.json").read_text())
-                repository.register_building(session, doc)
-            repository.save_assessment(session, reading.building.building_id, result)
+                register_building(session, doc)
+            save_assessment(session, reading.building.building_id, result)
         t3 = time.perf_counter()
         runs.append({"read_s": t1 - t0, "chain_s": t2 - t1, "store_s": t3 - t2,
                      "steps_s": result["provenance"]["timings_s"], "tag": result["tag"]})

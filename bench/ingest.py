@@ -816,7 +816,7 @@ def markdown(runs: dict[str, dict]) -> str:
         "`service.workers.detector.process_many`). In the scale-out topology "
         "(`-api+worker`) the worker instead reads the stored chunks back every poll (a "
         "query for the keys received in the last 10 s, then the new ones' payloads in one "
-        "driver query, `service.store.repository.chunk_frames`) and decodes them again, "
+        "driver query, `service.store.chunks.chunk_frames`) and decodes them again, "
         "which the one-process serve hands over in memory. `python -m bench.ingest_stages` "
         "measures the zenoh stages alone, in one quiet process (`ingest_stages.md`).",
         "",

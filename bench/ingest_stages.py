@@ -63,8 +63,10 @@ def _best_us(fn: Callable[[], object], n_chunks: int, repeat: int) -> float:
 def run(args: argparse.Namespace) -> dict:
     from service import migrations, wire
     from service.settings import Settings
-    from service.store import repository
+    from service.store.buildings import register_building
     from service.store.db import make_engine, make_sessionmaker, session_scope
+    from service.store.devices import register_device
+    from service.store.transactions import unit_of_work
     from service.transport import Ingestor, device_key
     from service.transport.zenoh_transport import CHANNEL_CAPACITY
 
@@ -75,13 +77,11 @@ def run(args: argparse.Namespace) -> dict:
         engine = make_engine(url)
         sessions = make_sessionmaker(engine)
         tokens = {}
-        with session_scope(sessions) as session:
+        with session_scope(sessions) as session, unit_of_work(session):
             for building_id in sorted({p.building_id for p in phones}):
-                repository.register_building(session, building_doc(building_id))
+                register_building(session, building_doc(building_id))
             for phone in phones:
-                _, tokens[phone.device_id], _ = repository.register_device(
-                    session, device_doc(phone)
-                )
+                _, tokens[phone.device_id], _ = register_device(session, device_doc(phone))
         # every pass of the storing stages needs seqs of its own: the phones' chunks of
         # store_passes x seconds, pass p holding seconds p*seconds ... (p+1)*seconds - 1
         frames = {

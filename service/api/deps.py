@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 
 from service.errors import Unauthorized
 from service.settings import Settings
-from service.store import repository
+from service.store.devices import device_for_token
 from service.store.models import Device
 
 admin_key_header = APIKeyHeader(
@@ -94,7 +94,7 @@ def current_device(
     """The device whose bearer token the request carries; 401 when none or unknown."""
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise Unauthorized("an 'Authorization: Bearer <device token>' header is required")
-    device = repository.device_for_token(session, credentials.credentials)
+    device = device_for_token(session, credentials.credentials)
     if device is None:
         raise Unauthorized("the device token is unknown or was rotated", code="invalid_token")
     return device

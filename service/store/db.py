@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event, text
 from sqlalchemy.engine import ExceptionContext, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -52,7 +52,7 @@ SQLITE_CACHED_STATEMENTS = 0
 128 by default): none. A statement keeps the values last bound to it, copied into
 SQLite's memory, as long as it stays prepared, and the ingest's multi-row statements
 (``INSERT ... VALUES`` of up to 500 chunks, ``IN`` lists of up to 500 keys;
-:mod:`service.store.repository`) have a new SQL text for every row count: the cache
+:mod:`service.store.chunks`) have a new SQL text for every row count: the cache
 held the payloads (4.4 kB a 1-s chunk) of its last 128 batch sizes, up to 280 MiB a
 connection. ``bench.soak`` zenoh 1000 phones: the serve at 450-490 MiB with the cache,
 about 240-280 without (tests/service/test_store_memory.py measures it). Preparing anew
@@ -226,7 +226,8 @@ def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
 
 @contextmanager
 def session_scope(sessions: sessionmaker[Session]) -> Iterator[Session]:
-    """A session for one unit of work, closed afterwards (rolled back if not committed)."""
+    """A session, closed afterwards (rolled back if not committed); the transaction is the
+    caller's (:func:`service.store.transactions.unit_of_work`)."""
     session = sessions()
     try:
         yield session
@@ -235,3 +236,8 @@ def session_scope(sessions: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def ping(session: Session) -> None:
+    """Raise unless the database answers a trivial query."""
+    session.execute(text("SELECT 1"))

@@ -5,10 +5,10 @@ Why: each ``POST /v1/ingest/chunks`` used to be a transaction of its own, so one
 its WAL per commit likewise), and with a few senders in parallel the commits, not the
 checks, set the pace (issue 7). Here one thread, the committer, takes every request
 waiting (whole requests, up to :data:`GROUP_MAX_CHUNKS` chunks together), stores them
-with :func:`~service.store.repository.store_chunks_of_devices` (what the zenoh ingest
+with :func:`~service.store.transactions.commit_chunks` (what the zenoh ingest
 uses: one transaction for many devices), commits once, tells the ingest listeners, and
 only then answers each request (its future) with its own
-:class:`~service.store.repository.IngestReport`. No request waits for others to come:
+:class:`~service.store.chunks.IngestReport`. No request waits for others to come:
 a group is whatever queued while the previous one committed.
 
 A request's report is the one it would have got alone, committed in the order the
@@ -44,10 +44,10 @@ from dataclasses import dataclass
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.store import repository
+from service.store.chunks import IngestReport
 from service.store.db import session_scope
 from service.store.models import Device
-from service.store.repository import IngestReport
+from service.store.transactions import commit_chunks
 from service.wire import Frame
 
 log = logging.getLogger(__name__)
@@ -188,7 +188,7 @@ class GroupCommitter:
         for pending in group:
             by_device.setdefault(pending.device.device_id, []).extend(pending.frames)
         with session_scope(self.sessions) as session:
-            return repository.store_chunks_of_devices(session, by_device)
+            return commit_chunks(session, by_device)
 
 
 def _split(group: list[_Pending], stored: dict[str, IngestReport]) -> list[IngestReport]:

@@ -17,6 +17,10 @@ time) and on PostgreSQL (the row lock makes a concurrent update re-check its
   PostgreSQL the updated row stays locked until that transaction commits, so a
   takeover waits for the write in progress.
 
+Nothing here commits: each change is the caller's unit of work
+(:func:`service.store.transactions.unit_of_work`), committed at once so that a lease
+row is not held locked longer than the change.
+
 Times are the workers' UTC clocks: hosts must be NTP-synchronised to well
 under ``lease_s`` (the deployment default is 15 s).
 """
@@ -26,27 +30,18 @@ from __future__ import annotations
 from collections.abc import Iterable
 from datetime import datetime, timedelta
 
-from sqlalchemy import or_, select, update
-from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
+from service.store import sql
 from service.store.models import BuildingLease
 
 
-def _insert(session: Session):
-    dialect = session.get_bind().dialect.name
-    if dialect == "postgresql":
-        return postgresql.insert(BuildingLease)
-    if dialect == "sqlite":
-        return sqlite.insert(BuildingLease)
-    raise ValueError(f"leases support sqlite and postgresql, not the {dialect!r} dialect")
-
-
 def acquire(session: Session, building_id: str, owner: str, now: datetime, lease_s: float) -> bool:
-    """Take (or keep) ``building_id`` for ``owner`` if it is free or expired; commits."""
+    """Take (or keep) ``building_id`` for ``owner`` if it is free or expired; whether it did."""
     expires = now + timedelta(seconds=lease_s)
     session.execute(
-        _insert(session)
+        sql.dialect_insert(session, BuildingLease)
         .values(
             building_id=building_id,
             owner=None,
@@ -69,19 +64,17 @@ def acquire(session: Session, building_id: str, owner: str, now: datetime, lease
         .values(owner=owner, lease_expires_at=expires, heartbeat_at=now, acquired_at=now)
         .execution_options(synchronize_session=False)
     )
-    session.commit()
     return result.rowcount == 1
 
 
 def renew(session: Session, owner: str, now: datetime, lease_s: float) -> set[str]:
-    """Extend every lease ``owner`` holds; commits; the buildings it still owns."""
+    """Extend every lease ``owner`` holds; the buildings it still owns."""
     session.execute(
         update(BuildingLease)
         .where(BuildingLease.owner == owner)
         .values(lease_expires_at=now + timedelta(seconds=lease_s), heartbeat_at=now)
         .execution_options(synchronize_session=False)
     )
-    session.commit()
     return owned(session, owner)
 
 
@@ -108,7 +101,7 @@ def expired(session: Session, owner: str, now: datetime) -> list[str]:
 
 
 def release(session: Session, building_ids: Iterable[str], owner: str, now: datetime) -> None:
-    """Give buildings up (only those ``owner`` still holds); commits."""
+    """Give buildings up (only those ``owner`` still holds)."""
     ids = list(building_ids)
     if not ids:
         return
@@ -118,13 +111,13 @@ def release(session: Session, building_ids: Iterable[str], owner: str, now: date
         .values(owner=None, lease_expires_at=now, heartbeat_at=now)
         .execution_options(synchronize_session=False)
     )
-    session.commit()
 
 
 def hold_for_write(
     session: Session, building_id: str, owner: str, now: datetime, lease_s: float
 ) -> bool:
-    """In the caller's transaction (no commit): renew and lock the lease if ``owner`` holds it."""
+    """Renew and lock the lease if ``owner`` holds it (the lock lasts until the caller's
+    transaction ends); whether it does."""
     result = session.execute(
         update(BuildingLease)
         .where(BuildingLease.building_id == building_id, BuildingLease.owner == owner)
@@ -132,3 +125,14 @@ def hold_for_write(
         .execution_options(synchronize_session=False)
     )
     return result.rowcount == 1
+
+
+def loads(session: Session, now: datetime) -> dict[str, int]:
+    """``{owner: buildings held}`` of the leases not expired at ``now``."""
+    return dict(
+        session.execute(
+            select(BuildingLease.owner, func.count())
+            .where(BuildingLease.owner.is_not(None), BuildingLease.lease_expires_at >= now)
+            .group_by(BuildingLease.owner)
+        ).all()
+    )

@@ -5,7 +5,10 @@
 - :mod:`service.workers.buffer`: one device's bounded stream state;
 - :mod:`service.workers.building`: one building's event state machine (time bases);
 - :mod:`service.workers.assessment`: stored chunks to the chain's input, the chain;
-- :mod:`service.workers.manager`: the queue, the threads and the pool;
+- :mod:`service.workers.jobs`: the assessment jobs' runner (``serve`` and ``worker``);
+- :mod:`service.workers.messages`: what the worker thread's queue carries;
+- :mod:`service.workers.manager`: the queue, the worker thread, the job runner;
+- :mod:`service.workers.owned`: ``quaketag worker``'s leases and store poller;
 - :mod:`service.workers.recovery`: the state rebuilt from the store after a restart.
 """
 

@@ -39,7 +39,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 from pipeline.units import NS_PER_S
 from service.settings import Settings
@@ -48,9 +48,6 @@ from service.wire import Frame
 from service.workers.buffer import DetectionBatch, DeviceStream
 from service.workers.coincidence import Interval, coincidences, qualifies
 from service.workers.detector import StaLta
-
-if TYPE_CHECKING:
-    from service.workers.recovery import StoredEvent
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +126,17 @@ class EventState:
     first_assessed_wall_s: float | None = None
     last_late_wall_s: float = -math.inf
     assessments: int = 0
+
+
+@dataclass(frozen=True)
+class StoredEvent:
+    """An unfinished event as the store has it (epoch ns): what :meth:`BuildingWorker.resume`
+    takes up after a restart (:mod:`service.workers.recovery` reads them)."""
+
+    event_id: int
+    start_ns: int
+    end_ns: int | None
+    status: str
 
 
 @dataclass(frozen=True)

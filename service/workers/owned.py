@@ -20,8 +20,9 @@ polls the store and runs detection and assessment for the buildings it owns.
   leaves new buildings to it for a poll (the buildings spread).
 - :class:`OwnedWorkers` is :class:`~service.workers.manager.Workers` whose
   store writes are guarded by the lease in the same transaction
-  (:func:`~service.store.leases.hold_for_write`): a worker that lost a
-  building cannot write its events or assessments. An event re-detected
+  (:class:`~service.workers.jobs.LeaseGuard`, for the job runner's writes and the
+  event writes here): a worker that lost a building cannot write its events or
+  assessments. An event re-detected
   after a takeover is the stored event of that start (within
   ``coincidence_window_s``), not a new row, and its first assessment is
   written only while the event is not ``assessed`` yet (``UPDATE events SET
@@ -41,21 +42,19 @@ from collections import defaultdict
 from datetime import datetime, timedelta
 from pathlib import Path
 
-from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.store import leases, repository
+from service.store import chunks, devices, events, leases
 from service.store.db import session_scope
-from service.store.models import BuildingLease, Chunk, Device, Event, utc_now
+from service.store.models import utc_now
+from service.store.transactions import unit_of_work
 from service.workers import recovery
-from service.workers.building import AssessmentJob, BuildingWorker, WorkerConfig
-from service.workers.manager import DB_RETRY_S, Workers, _utc
+from service.workers.building import AssessmentJob, Port, WorkerConfig
+from service.workers.jobs import DB_RETRY_S, LeaseGuard
+from service.workers.manager import Workers, utc_of_ns
+from service.workers.messages import Drop, Message
 
 log = logging.getLogger(__name__)
-
-
-class LeaseLost(RuntimeError):
-    """The building is owned by another worker now; the write was rolled back."""
 
 
 class OwnedWorkers(Workers):
@@ -70,9 +69,16 @@ class OwnedWorkers(Workers):
         lease_s: float,
         **kwargs,
     ) -> None:
-        super().__init__(sessions, config, **kwargs)
-        self.owner = owner
-        self.lease_s = lease_s
+        self.guard = LeaseGuard(owner, lease_s)
+        super().__init__(sessions, config, guard=self.guard, **kwargs)
+
+    @property
+    def owner(self) -> str:
+        return self.guard.owner
+
+    @property
+    def lease_s(self) -> float:
+        return self.guard.lease_s
 
     def start(self, *, recover: bool = False) -> None:
         """Start the threads; recovery is per building, when :class:`StorePoller` acquires it."""
@@ -80,98 +86,22 @@ class OwnedWorkers(Workers):
 
     def drop(self, building_id: str) -> None:
         """Forget a building's state (it moved to another worker); via the worker thread."""
-        self._queue.put(("drop", building_id))
+        self._queue.put(Drop(building_id))
 
-    def _handle(self, item: tuple) -> None:
-        if item[0] == "drop":
-            if self.buildings.pop(item[1], None) is not None:
-                log.info("%s: moved to another worker; its state here is dropped", item[1])
-            return
-        super()._handle(item)
-
-    def _worker(self, building_id: str) -> BuildingWorker:
-        worker = self.buildings.get(building_id)
-        if worker is None:
-            worker = BuildingWorker(building_id, self.config, _OwnedPort(self, building_id))
-            self.buildings[building_id] = worker
-        return worker
-
-    def _hold(self, session: Session, building_id: str) -> None:
-        if not leases.hold_for_write(session, building_id, self.owner, utc_now(), self.lease_s):
-            session.rollback()
-            raise LeaseLost(f"building {building_id!r} is no longer owned by {self.owner!r}")
-
-    def _run_job(self, job: AssessmentJob) -> None:
-        ok = False
-        what = f"{job.building_id}: event {job.event_id}"
-
-        def read(session: Session):
-            event = session.get(Event, job.event_id)
-            if job.attempt == 1 and event is not None and event.status == "assessed":
-                return None
-            return self._chain_input(session, job)
-
-        try:
-            chain_input = self.with_db_retry(read, what)
-            if chain_input is None:
+    def _handle(self, message: Message) -> None:
+        if isinstance(message, Drop):
+            if self.buildings.pop(message.building_id, None) is not None:
                 log.info(
-                    "%s: event %s was assessed already (by an earlier owner); not re-run",
-                    job.building_id,
-                    job.event_id,
+                    "%s: moved to another worker; its state here is dropped", message.building_id
                 )
-                self.counts["already_assessed"] += 1
-                ok = True
-                return
-            result = self._chain(*chain_input)
-            written = self.with_db_retry(lambda s: self._save(s, job, result), what)
-            ok = True
-            if written is None:
-                self.counts["already_assessed"] += 1
-                log.info("%s: event %s was assessed meanwhile", job.building_id, job.event_id)
-                return
-            self.counts["assessments"] += 1
-            log.info(
-                "%s: event %s assessed by %s (run %d): tag %s, max peak IDR %s",
-                job.building_id,
-                job.event_id,
-                self.owner,
-                job.attempt,
-                written.tag,
-                written.max_peak_idr,
-            )
-        except LeaseLost as exc:
-            self.counts["lease_lost"] += 1
-            log.warning(
-                "%s: assessment of event %s not written: %s", job.building_id, job.event_id, exc
-            )
-        except Exception:
-            self._job_failed(job)
-        finally:
-            self._job_done(job, ok)
+            return
+        super()._handle(message)
 
-    def _before_write(self, session: Session, building_id: str) -> None:
-        self._hold(session, building_id)
-
-    def _save(self, session: Session, job: AssessmentJob, result: dict):
-        """Lease held, first assessment only while not assessed, then the row; one commit."""
-        self._hold(session, job.building_id)
-        if job.attempt == 1:
-            claimed = session.execute(
-                update(Event)
-                .where(Event.id == job.event_id, Event.status != "assessed")
-                .values(status="assessed", updated_at=utc_now())
-                .execution_options(synchronize_session=False)
-            )
-            if claimed.rowcount != 1:
-                session.commit()  # the lease renewal
-                return None
-        _, assessment = repository.save_assessment(
-            session, job.building_id, result, event_id=job.event_id
-        )
-        return assessment
+    def _port(self, building_id: str) -> Port:
+        return OwnedPort(self, building_id)
 
 
-class _OwnedPort:
+class OwnedPort:
     """A building worker's port whose event writes need the lease; re-detection adopts."""
 
     def __init__(self, workers: OwnedWorkers, building_id: str) -> None:
@@ -180,21 +110,11 @@ class _OwnedPort:
 
     def open_event(self, building_id: str, start_ns: int) -> int:
         tolerance = timedelta(seconds=self.workers.config.coincidence_window_s)
-        start = _utc(start_ns)
-        with session_scope(self.workers.sessions) as session:
-            self.workers._hold(session, building_id)
-            existing = session.scalars(
-                select(Event)
-                .where(
-                    Event.building_id == building_id,
-                    Event.start_time >= start - tolerance,
-                    Event.start_time <= start + tolerance,
-                )
-                .order_by(Event.id)
-                .limit(1)
-            ).first()
+        start = utc_of_ns(start_ns)
+        with session_scope(self.workers.sessions) as session, unit_of_work(session):
+            self.workers.guard.hold(session, building_id)
+            existing = events.event_near(session, building_id, start, tolerance)
             if existing is not None:
-                session.commit()
                 log.info(
                     "%s: event %s (%s) picked up from the store",
                     building_id,
@@ -202,22 +122,21 @@ class _OwnedPort:
                     existing.status,
                 )
                 return existing.id
-            return repository.open_event(session, building_id, start).id
+            return events.open_event(session, building_id, start).id
 
     def close_event(self, event_id: int, end_ns: int) -> None:
-        with session_scope(self.workers.sessions) as session:
-            self.workers._hold(session, self.building_id)
-            event = session.get(Event, event_id)
+        with session_scope(self.workers.sessions) as session, unit_of_work(session):
+            self.workers.guard.hold(session, self.building_id)
+            event = events.get_event(session, event_id)
             if event is None:
-                session.rollback()
+                session.rollback()  # nothing to write, the lease renewal included
                 return
             if event.status in ("assessed", "failed"):  # an earlier owner got further
-                session.commit()
                 return
-            repository.update_event(session, event_id, end_time=_utc(end_ns), status="closed")
+            events.update_event(session, event_id, end_time=utc_of_ns(end_ns), status="closed")
 
     def submit(self, job: AssessmentJob) -> None:
-        self.workers.submit(job)
+        self.workers.jobs.submit(job)
 
 
 class StorePoller:
@@ -262,7 +181,7 @@ class StorePoller:
             self._thread = None
 
     def release_all(self) -> None:
-        with session_scope(self.sessions) as session:
+        with session_scope(self.sessions) as session, unit_of_work(session):
             leases.release(session, self.owned, self.owner, utc_now())
         self.owned.clear()
 
@@ -282,16 +201,13 @@ class StorePoller:
     def poll_once(self) -> None:
         now = utc_now()
         with session_scope(self.sessions) as session:
-            still = leases.renew(session, self.owner, now, self.lease_s)
+            with unit_of_work(session):
+                still = leases.renew(session, self.owner, now, self.lease_s)
             for building_id in self.owned - still:
                 log.warning("worker %s: lost building %s", self.owner, building_id)
                 self.workers.drop(building_id)
             self.owned = still
-            rows = session.execute(
-                select(Chunk.device_id, Chunk.seq, Chunk.received_at, Device.building_id)
-                .join(Device, Device.device_id == Chunk.device_id)
-                .where(Chunk.received_at >= self.cursor - self.lookback)
-            ).all()
+            rows = chunks.received_keys(session, self.cursor - self.lookback)
             fresh: dict[str, list[tuple[str, int]]] = defaultdict(list)
             for device_id, seq, received_at, building_id in rows:
                 if (device_id, seq) not in self.seen:
@@ -316,13 +232,7 @@ class StorePoller:
     def _acquire(self, session: Session, now: datetime) -> set[str]:
         if not self.wanted:
             return set()
-        loads = dict(
-            session.execute(
-                select(BuildingLease.owner, func.count())
-                .where(BuildingLease.owner.is_not(None), BuildingLease.lease_expires_at >= now)
-                .group_by(BuildingLease.owner)
-            ).all()
-        )
+        loads = leases.loads(session, now)
         others = [n for owner, n in loads.items() if owner != self.owner]
         acquired: set[str] = set()
         candidates = list(self.wanted)
@@ -331,7 +241,9 @@ class StorePoller:
             mine = len(self.owned)
             if others and mine > min(others):
                 break  # the least loaded other worker takes it; if it is dead, its leases expire
-            if leases.acquire(session, building_id, self.owner, now, self.lease_s):
+            with unit_of_work(session):
+                won = leases.acquire(session, building_id, self.owner, now, self.lease_s)
+            if won:
                 log.info("worker %s: owns building %s", self.owner, building_id)
                 self.owned.add(building_id)
                 acquired.add(building_id)
@@ -343,19 +255,18 @@ class StorePoller:
         stored chunks of the last ``buffer_s`` and of those events (:mod:`.recovery`)."""
         plan = recovery.plan(session, building_id, self.workers.config)
         history = self.workers.history_of(session, plan, now - self.history)
-        for _, frames in history:
-            for frame in frames:
+        for data in history:
+            for frame in data.frames:
                 self.seen.setdefault((frame.device_id, frame.seq), now)
         self.workers.resume(plan, history)
         self.last_fed[building_id] = time.monotonic()
 
     def _feed(self, session: Session, building_id: str, keys: list[tuple[str, int]]) -> None:
         """The building's new chunks to the workers, device by device in seq order."""
-        frames_of = repository.chunk_frames(session, keys)
+        frames_of = chunks.chunk_frames(session, keys)
         if not frames_of:
             return
-        devices = session.scalars(select(Device).where(Device.device_id.in_(list(frames_of))))
-        for device in sorted(devices, key=lambda d: d.device_id):
+        for device in devices.devices_by_id(session, frames_of):
             self.workers.on_ingest(device, frames_of[device.device_id])
             self.last_fed[building_id] = time.monotonic()
 
@@ -369,7 +280,8 @@ class StorePoller:
             if b not in active and self.last_fed.get(b, -float("inf")) < idle_since
         ]
         if done:
-            leases.release(session, done, self.owner, now)
+            with unit_of_work(session):
+                leases.release(session, done, self.owner, now)
             for b in done:
                 self.owned.discard(b)
                 self.last_fed.pop(b, None)

@@ -33,27 +33,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from pipeline.units import NS_PER_S
-from service.store import repository
-from service.store.models import Chunk, Device, Event
+from service.store import chunks, devices, events
+from service.store.models import Device
 from service.wire import Frame
-from service.workers.building import WorkerConfig
+from service.workers.building import StoredEvent, WorkerConfig
 
 UNFINISHED = ("open", "closed")
 """Event statuses a restarted worker takes up again (``assessed`` and ``failed`` are final)."""
-
-
-@dataclass(frozen=True)
-class StoredEvent:
-    """An unfinished event as the store has it (epoch ns)."""
-
-    event_id: int
-    start_ns: int
-    end_ns: int | None
-    status: str
 
 
 @dataclass(frozen=True)
@@ -74,9 +63,7 @@ def _ns(value: datetime) -> int:
 
 def plan(session: Session, building_id: str, config: WorkerConfig) -> Plan:
     """The building's unfinished events, oldest first, and the consumed-trigger horizon."""
-    rows = session.scalars(
-        select(Event).where(Event.building_id == building_id).order_by(Event.start_time, Event.id)
-    ).all()
+    rows = events.events_of_building(session, building_id)
     unfinished = [
         StoredEvent(
             e.id, _ns(e.start_time), None if e.end_time is None else _ns(e.end_time), e.status
@@ -99,15 +86,8 @@ def plan(session: Session, building_id: str, config: WorkerConfig) -> Plan:
 
 def buildings_to_recover(session: Session, received_since: datetime) -> list[str]:
     """Buildings with an unfinished event or with chunks received since ``received_since``."""
-    with_events = session.scalars(
-        select(Event.building_id).where(Event.status.in_(UNFINISHED)).distinct()
-    ).all()
-    with_data = session.scalars(
-        select(Device.building_id)
-        .join(Chunk, Chunk.device_id == Device.device_id)
-        .where(Chunk.received_at >= received_since)
-        .distinct()
-    ).all()
+    with_events = events.buildings_with_status(session, UNFINISHED)
+    with_data = chunks.buildings_received_since(session, received_since)
     return sorted(set(with_events) | set(with_data))
 
 
@@ -116,18 +96,16 @@ def history(
 ) -> list[tuple[Device, list[Frame]]]:
     """Per device of the building, its chunks to feed again (module docstring), in seq order:
     the keys from one query over the building's devices, the frames through
-    :func:`~service.store.repository.chunk_frames` (no ORM object per chunk)."""
-    devices = repository.devices_of_building(session, building_id)
-    condition = Chunk.received_at >= received_since
-    if from_ns is not None:
-        condition = or_(condition, Chunk.t_last_ns >= from_ns)
-    keys = session.execute(
-        select(Chunk.device_id, Chunk.seq).where(
-            Chunk.device_id.in_([d.device_id for d in devices]), condition
-        )
-    ).all()
-    frames_of = repository.chunk_frames(session, [tuple(k) for k in keys]) if keys else {}
-    return [(d, frames_of[d.device_id]) for d in devices if d.device_id in frames_of]
+    :func:`~service.store.chunks.chunk_frames` (no ORM object per chunk)."""
+    building_devices = devices.devices_of_building(session, building_id)
+    keys = chunks.history_keys(
+        session,
+        [d.device_id for d in building_devices],
+        received_since=received_since,
+        from_ns=from_ns,
+    )
+    frames_of = chunks.chunk_frames(session, keys) if keys else {}
+    return [(d, frames_of[d.device_id]) for d in building_devices if d.device_id in frames_of]
 
 
 def received_since(now: datetime, config: WorkerConfig) -> datetime:

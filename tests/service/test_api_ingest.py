@@ -13,8 +13,11 @@ from sqlalchemy import func, select
 
 from service import wire
 from service.api.app import BodySizeLimit
-from service.store import repository
+from service.store import sql
+from service.store.chunks import chunks_in_range, stored_seqs
 from service.store.models import Chunk, NoiseProfile
+from service.store.noise import latest_noise_profile
+from service.store.transactions import commit_chunks
 from tests.service.helpers import T0_NS, bearer, make_frame, register
 
 A, B = "b17-f1-p01", "b17-f2-p01"
@@ -48,7 +51,7 @@ def n_chunks(sessions) -> int:
 
 def stored(sessions, device_id):
     with sessions() as session:
-        return repository.chunks_in_range(session, device_id)
+        return chunks_in_range(session, device_id)
 
 
 @pytest.mark.parametrize("form", ["binary", "json"])
@@ -70,11 +73,11 @@ def test_chunks_are_stored_as_sent(client, sessions, tokens, form):
 def test_a_batch_is_stored_column_for_column_as_the_orm_reads_it(sessions, tokens, monkeypatch):
     # the store writes rows with the driver's own multi-row INSERTs: what the ORM reads back,
     # and what a query on received_at finds, must be what it was given; three statements here
-    monkeypatch.setattr(repository, "ROWS_PER_INSERT", 4)
+    monkeypatch.setattr(sql, "ROWS_PER_INSERT", 4)
     frames = {A: [make_frame(A, s, n=20) for s in range(7)], B: [make_frame(B, 3, n=30)]}
     when = datetime(2027, 1, 2, 3, 4, 5, 678901, tzinfo=UTC)
     with sessions() as session:
-        reports = repository.store_chunks_of_devices(session, frames, received_at=when)
+        reports = commit_chunks(session, frames, received_at=when)
     assert {d: r.accepted for d, r in reports.items()} == {A: list(range(7)), B: [3]}
     with sessions() as session:
         rows = session.scalars(
@@ -127,9 +130,9 @@ def test_out_of_order_seqs_are_accepted(client, sessions, tokens):
     rows = stored(sessions, A)
     assert [c.seq for c in rows] == list(range(6))
     with sessions() as session:
-        assert repository.stored_seqs(session, A) == list(range(6))
+        assert stored_seqs(session, A) == list(range(6))
         # a time window picks the overlapping chunks only (50 samples at 200 Hz = 250 ms each)
-        window = repository.chunks_in_range(session, A, T0_NS + 300_000_000, T0_NS + 600_000_000)
+        window = chunks_in_range(session, A, T0_NS + 300_000_000, T0_NS + 600_000_000)
         assert [c.seq for c in window] == [1, 2]
 
 
@@ -360,10 +363,10 @@ def test_noise_window_is_stored_with_its_statistics(client, sessions, tokens, fo
     np.testing.assert_allclose(out["mean_m_s2"], acc.mean(axis=0), rtol=1e-12)
     np.testing.assert_allclose(out["std_m_s2"], acc.std(axis=0, ddof=1), rtol=1e-12)
     with sessions() as session:
-        profile = repository.latest_noise_profile(session, A)
+        profile = latest_noise_profile(session, A)
         assert profile.id == out["noise_profile_id"]
         assert profile.payload == frame.payload()
-        assert repository.latest_noise_profile(session, B) is None
+        assert latest_noise_profile(session, B) is None
 
 
 def test_newest_noise_window_is_the_profile(client, sessions, tokens):
@@ -376,7 +379,7 @@ def test_newest_noise_window_is_the_profile(client, sessions, tokens):
         )
         assert r.status_code == 201
     with sessions() as session:
-        assert repository.latest_noise_profile(session, A).id == r.json()["noise_profile_id"]
+        assert latest_noise_profile(session, A).id == r.json()["noise_profile_id"]
 
 
 @pytest.mark.parametrize(
@@ -413,17 +416,17 @@ def test_a_concurrent_insert_of_the_same_seq_is_resolved(sessions, tokens, monke
     frame, forged = make_frame(A, 4), make_frame(A, 5)
     other = sessions()
     raced = []
-    write = repository._insert_rows
+    write = sql.insert_rows
 
     def race(session, table, columns, rows):
         if table == "chunks" and not raced:
             raced.append(True)
-            repository.store_chunks(other, A, [frame, make_frame(A, 5, seed=99)])
+            commit_chunks(other, {A: [frame, make_frame(A, 5, seed=99)]})
         write(session, table, columns, rows)
 
-    monkeypatch.setattr(repository, "_insert_rows", race)
+    monkeypatch.setattr(sql, "insert_rows", race)
     with sessions() as session:
-        report = repository.store_chunks(session, A, [frame, forged])
+        report = commit_chunks(session, {A: [frame, forged]})[A]
     other.close()
     assert raced
     assert report.accepted == []

@@ -8,8 +8,10 @@ import pytest
 from sqlalchemy import func, select
 
 from service import wire
-from service.store import repository
+from service.store.assessments import save_assessment
+from service.store.events import open_event, update_event
 from service.store.models import Assessment, Event
+from service.store.transactions import unit_of_work
 from tests.service.helpers import BUILDING, TestClient, admin
 
 OTHER = {**BUILDING, "building_id": "b18", "name": "Annex", "story_heights_m": [3.5, 3.5]}
@@ -82,13 +84,13 @@ def history(client, sessions):
             OTHER, "2026-02-01T00:00:00.000Z", "2026-02-01T00:00:30.000Z", [0.001, 0.002], "green"
         ),
     }
-    with sessions() as session:
-        jan, _ = repository.save_assessment(session, "b17", docs["jan"])
-        mar, _ = repository.save_assessment(session, "b17", docs["mar"])
-        repository.save_assessment(session, "b17", docs["mar2"], event_id=mar.id)
-        repository.save_assessment(session, "b18", docs["b18"])
+    with sessions() as session, unit_of_work(session):
+        jan, _ = save_assessment(session, "b17", docs["jan"])
+        mar, _ = save_assessment(session, "b17", docs["mar"])
+        save_assessment(session, "b17", docs["mar2"], event_id=mar.id)
+        save_assessment(session, "b18", docs["b18"])
         # late data re-assesses the January event after the March one: not the latest event
-        repository.save_assessment(session, "b17", docs["jan"], event_id=jan.id)
+        save_assessment(session, "b17", docs["jan"], event_id=jan.id)
     return docs
 
 
@@ -200,8 +202,8 @@ def test_event_and_assessment_are_one_transaction(client, sessions):
         BUILDING, "2026-01-10T08:00:00.000Z", "2026-01-10T08:01:00.000Z", [0.001] * 4, "green"
     )
     doc["provenance"] = {"unserialisable": {1, 2}}  # the assessment row cannot be written
-    with sessions() as session, pytest.raises(Exception, match="set"):
-        repository.save_assessment(session, "b17", doc)
+    with sessions() as session, pytest.raises(Exception, match="set"), unit_of_work(session):
+        save_assessment(session, "b17", doc)
     with sessions() as session:
         assert session.scalar(select(func.count()).select_from(Event)) == 0
         assert session.scalar(select(func.count()).select_from(Assessment)) == 0
@@ -211,19 +213,22 @@ def test_detector_event_then_assessment(client, sessions):
     client.post("/v1/buildings", json=BUILDING, headers=admin())
     start = datetime(2026, 4, 1, 6, 30, tzinfo=UTC)
     with sessions() as session:
-        event = repository.open_event(session, "b17", start)
+        with unit_of_work(session):
+            event = open_event(session, "b17", start)
         assert client.get("/v1/events").json()[0]["status"] == "open"
         assert client.get("/v1/events").json()[0]["end"] is None
-        repository.update_event(
-            session, event.id, end_time=datetime(2026, 4, 1, 6, 31, tzinfo=UTC), status="closed"
-        )
+        with unit_of_work(session):
+            update_event(
+                session, event.id, end_time=datetime(2026, 4, 1, 6, 31, tzinfo=UTC), status="closed"
+            )
         doc = result(
             BUILDING, "2026-04-01T06:30:01.000Z", "2026-04-01T06:30:50.000Z", [0.002] * 4, "green"
         )
-        _, assessment = repository.save_assessment(session, "b17", doc, event_id=event.id)
+        with unit_of_work(session):
+            _, assessment = save_assessment(session, "b17", doc, event_id=event.id)
         assert assessment.event_id == event.id
         with pytest.raises(ValueError, match="status 'done'"):
-            repository.update_event(session, event.id, status="done")
+            update_event(session, event.id, status="done")
     [row] = client.get("/v1/events").json()
     assert (row["status"], row["start"], row["end"]) == (
         "assessed",
@@ -248,7 +253,7 @@ def test_save_assessment_checks_the_result(client, sessions, change, message):
         BUILDING, "2026-01-10T08:00:00.000Z", "2026-01-10T08:01:00.000Z", [0.001] * 4, "green"
     )
     with sessions() as session, pytest.raises(ValueError, match=message):
-        repository.save_assessment(session, "b17", {**doc, **change})
+        save_assessment(session, "b17", {**doc, **change})
 
 
 def test_health_and_readiness(client):
@@ -311,16 +316,16 @@ def test_unknown_result_without_its_own_window_carries_the_detected_event(client
     """The chain answers ``"event": null`` when it finds no shaking; the stored assessment
     then carries the detector's window, so CONTRACT §3's ``event`` is always there."""
     client.post("/v1/buildings", json=BUILDING, headers=admin())
-    with sessions() as session:
-        event = repository.open_event(session, "b17", datetime(2026, 4, 2, 6, 30, tzinfo=UTC))
-        repository.update_event(
+    with sessions() as session, unit_of_work(session):
+        event = open_event(session, "b17", datetime(2026, 4, 2, 6, 30, tzinfo=UTC))
+        update_event(
             session, event.id, end_time=datetime(2026, 4, 2, 6, 31, tzinfo=UTC), status="closed"
         )
         doc = result(
             BUILDING, "2026-04-02T06:30:01.000Z", "2026-04-02T06:30:50.000Z", [0.002] * 4, "green"
         )
         doc |= {"event": None, "tag": "unknown", "max_peak_idr": None}
-        repository.save_assessment(session, "b17", doc, event_id=event.id)
+        save_assessment(session, "b17", doc, event_id=event.id)
     r = client.get("/v1/buildings/b17/assessment")
     assert r.status_code == 200, r.text
     assert r.json()["event"] == {

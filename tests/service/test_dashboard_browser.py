@@ -27,8 +27,11 @@ from service import exports, migrations
 from service.api.app import create_app
 from service.api.routes.exports import get_floor_records_source
 from service.settings import Settings
-from service.store import repository
+from service.store.assessments import save_assessment
+from service.store.buildings import register_building
 from service.store.db import make_engine, make_sessionmaker, session_scope
+from service.store.events import open_event
+from service.store.transactions import unit_of_work
 from tests.service.live_server import LiveServer
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -117,14 +120,14 @@ def served(tmp_path_factory, chain_result):
     folder = tmp_path_factory.mktemp("api")
     engine = make_engine(f"sqlite:///{folder / 'quaketag.db'}")
     migrations.upgrade(engine)
-    with session_scope(make_sessionmaker(engine)) as session:
+    with session_scope(make_sessionmaker(engine)) as session, unit_of_work(session):
         for doc in (C3, ANNEX, DEPOT, SHED):
-            repository.register_building(session, doc)
+            register_building(session, doc)
         doc = {k: v for k, v in chain_result.items() if k != "records"}
-        repository.save_assessment(session, "c3", doc)
-        repository.save_assessment(session, "annex", RED_RESULT)
-        event = repository.open_event(session, "shed", datetime(2027, 1, 1, tzinfo=UTC))
-        repository.save_assessment(session, "shed", UNKNOWN_RESULT, event_id=event.id)
+        save_assessment(session, "c3", doc)
+        save_assessment(session, "annex", RED_RESULT)
+        event = open_event(session, "shed", datetime(2027, 1, 1, tzinfo=UTC))
+        save_assessment(session, "shed", UNKNOWN_RESULT, event_id=event.id)
     app = create_app(Settings(data_dir=folder, database_url=str(engine.url)), engine=engine)
     records = c3_records(chain_result)
     app.dependency_overrides[get_floor_records_source] = lambda: (

@@ -13,7 +13,8 @@ from service import exports
 from service.api.app import create_app
 from service.api.routes.exports import get_floor_records_source
 from service.cli import main
-from service.store import repository
+from service.store.assessments import save_assessment
+from service.store.transactions import unit_of_work
 from tests.service.helpers import BUILDING, admin
 from tests.service.live_server import LiveServer
 
@@ -41,9 +42,9 @@ def assessed(client, sessions):
     """b17 (located) assessed yellow, b18 (no location) assessed red."""
     for doc in (BUILDING, UNLOCATED):
         assert client.post("/v1/buildings", json=doc, headers=admin()).status_code == 201
-    with sessions() as session:
-        repository.save_assessment(session, "b17", result("b17", "yellow", 0.012))
-        repository.save_assessment(session, "b18", result("b18", "red", 0.03))
+    with sessions() as session, unit_of_work(session):
+        save_assessment(session, "b17", result("b17", "yellow", 0.012))
+        save_assessment(session, "b18", result("b18", "red", 0.03))
     return client
 
 
@@ -73,8 +74,8 @@ def test_geojson_export(assessed):
 
 
 def test_quakeml_export(assessed, sessions):
-    with sessions() as session:
-        repository.save_assessment(
+    with sessions() as session, unit_of_work(session):
+        save_assessment(
             session, "b17", result("b17", "red", 0.03, start="2026-02-01T00:00:00.000Z")
         )
     r = assessed.get("/v1/exports/events.quakeml")

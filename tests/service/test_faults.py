@@ -57,9 +57,12 @@ from pipeline import resample
 from service import wire
 from service.api.app import create_app
 from service.demo import free_port
-from service.store import repository
+from service.store.buildings import register_building
+from service.store.chunks import stored_seqs
 from service.store.db import make_engine, make_sessionmaker, session_scope
+from service.store.devices import register_device
 from service.store.models import Assessment, Chunk, Event
+from service.store.transactions import unit_of_work
 from service.transport import DeliveryError, DeviceRef, Ingestor
 from service.transport.http import HttpSender, backoff_s
 from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
@@ -241,11 +244,11 @@ def test_assessment_jobs_wait_for_the_database(rig, monkeypatch):
     """C3 for the workers: a job whose reads fail with OperationalError is retried, not failed."""
     from sqlalchemy.exc import OperationalError
 
-    import service.workers.manager as manager
+    import service.workers.jobs as jobs
 
     phones = four_phones(rig, shaken_floors=(0, 2))
     rig.play(phones, DURATION_S)
-    real = manager.load_reading
+    real = jobs.load_reading
     outages = iter([True, True])
 
     def flaky(session, *args):
@@ -254,8 +257,8 @@ def test_assessment_jobs_wait_for_the_database(rig, monkeypatch):
         return real(session, *args)
 
     waits: list[float] = []
-    monkeypatch.setattr(manager, "load_reading", flaky)
-    monkeypatch.setattr(rig.workers._stopping, "wait", lambda s: waits.append(s) or False)
+    monkeypatch.setattr(jobs, "load_reading", flaky)
+    monkeypatch.setattr(rig.workers.jobs.stopping, "wait", lambda s: waits.append(s) or False)
     rig.clock.now += 5.1
     rig.workers.tick()
     (event,) = events(rig.sessions)
@@ -272,7 +275,7 @@ def test_an_assessment_that_raises_marks_its_event_failed_once(rig, monkeypatch)
     def broken(reading, on_probation):
         raise RuntimeError("the chain broke")
 
-    monkeypatch.setattr(rig.workers, "_chain", broken)
+    monkeypatch.setattr(rig.workers.jobs, "chain", broken)
     rig.clock.now += 5.1
     rig.workers.tick()
     (event,) = events(rig.sessions)
@@ -346,7 +349,7 @@ class TcpProxy:
 
 def n_stored(sessions, device_id: str) -> list[int]:
     with session_scope(sessions) as session:
-        return repository.stored_seqs(session, device_id)
+        return stored_seqs(session, device_id)
 
 
 def test_ingest_answers_503_while_the_database_is_unreachable(db, db_backend, settings, sessions):
@@ -500,9 +503,9 @@ def test_the_http_sender_gives_up_at_its_retry_budget():
 def test_phones_resume_after_the_zenoh_peer_restarts(settings, sessions, monkeypatch):
     # the replay waits this long without progress before it resends; 2 s is plenty on loopback
     monkeypatch.setattr("clients.replay.CONFIRM_TIMEOUT_S", 2.0)
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
-        _, token, _ = repository.register_device(session, device_doc("b17-f1-p01", 1))
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
+        _, token, _ = register_device(session, device_doc("b17-f1-p01", 1))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ingestor = Ingestor(sessions, settings)
 

@@ -20,9 +20,11 @@ from sqlalchemy import func, select
 
 from service import wire
 from service.errors import ServiceError
-from service.store import repository
+from service.store.buildings import register_building
 from service.store.db import session_scope
+from service.store.devices import register_device
 from service.store.models import Chunk, NoiseProfile
+from service.store.transactions import unit_of_work
 from service.transport.base import Ingestor, device_key
 from tests.service.helpers import BUILDING, bearer, device_doc, make_frame
 
@@ -80,9 +82,9 @@ def stored_rows(sessions) -> int:
 
 @pytest.fixture
 def token(sessions):
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
-        _, token, _ = repository.register_device(session, device_doc(DEVICE, 1))
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
+        _, token, _ = register_device(session, device_doc(DEVICE, 1))
     return token
 
 

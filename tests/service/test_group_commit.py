@@ -18,9 +18,12 @@ from sqlalchemy import event
 
 from service import wire
 from service.errors import Forbidden
-from service.store import repository
+from service.store.buildings import register_building
+from service.store.chunks import chunks_in_range
 from service.store.db import session_scope
+from service.store.devices import register_device
 from service.store.group_commit import THREAD_NAME, GroupCommitter
+from service.store.transactions import unit_of_work
 from tests.service.helpers import BUILDING, bearer, device_doc, make_frame, register
 from tests.service.live_server import LiveServer
 
@@ -126,7 +129,7 @@ def post(client: httpx.Client, token: str, frames) -> httpx.Response:
 def stored(sessions, device_id: str) -> dict[int, str]:
     """``{seq: payload sha256}`` of the device's stored chunks."""
     with session_scope(sessions) as session:
-        return {c.seq: c.payload_sha256 for c in repository.chunks_in_range(session, device_id)}
+        return {c.seq: c.payload_sha256 for c in chunks_in_range(session, device_id)}
 
 
 def outcome(response: httpx.Response) -> tuple[list[int], list[int], list[int]]:
@@ -265,11 +268,10 @@ class HeldNotify:
 
 @pytest.fixture
 def devices(sessions):
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
         return {
-            d: repository.register_device(session, device_doc(d, floor))[0]
-            for d, floor in ((A, 1), (B, 2))
+            d: register_device(session, device_doc(d, floor))[0] for d, floor in ((A, 1), (B, 2))
         }
 
 

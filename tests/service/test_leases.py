@@ -6,8 +6,10 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 
-from service.store import leases, repository
+from service.store import leases
+from service.store.buildings import register_building
 from service.store.db import session_scope
+from service.store.transactions import unit_of_work
 from tests.service.helpers import BUILDING
 
 T0 = datetime(2026, 12, 14, 12, 0, tzinfo=UTC)
@@ -15,8 +17,8 @@ LEASE_S = 10.0
 
 
 def _register(sessions) -> str:
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
     return BUILDING["building_id"]
 
 
@@ -79,34 +81,38 @@ def test_owned_workers_write_each_event_once_and_only_with_the_lease(sessions):
 
     from service.store.models import Assessment, Event, utc_now
     from service.workers.building import AssessmentJob, WorkerConfig
-    from service.workers.owned import LeaseLost, OwnedWorkers
+    from service.workers.jobs import LeaseLost
+    from service.workers.owned import OwnedWorkers
 
     b = _register(sessions)
     config = WorkerConfig()
     w1 = OwnedWorkers(sessions, config, owner="w1", lease_s=LEASE_S)
     w2 = OwnedWorkers(sessions, config, owner="w2", lease_s=LEASE_S)
-    with session_scope(sessions) as s:
+    with session_scope(sessions) as s, unit_of_work(s):
         assert leases.acquire(s, b, "w1", utc_now(), LEASE_S)
     start_ns = int(T0.timestamp() * 1e9)
-    event_id = w1._worker(b).port.open_event(b, start_ns)
+    event_id = w1.building(b).port.open_event(b, start_ns)
     # the same event detected again (a takeover rebuilding state) is the stored row
-    assert w1._worker(b).port.open_event(b, start_ns + 2 * 10**9) == event_id
+    assert w1.building(b).port.open_event(b, start_ns + 2 * 10**9) == event_id
     with pytest.raises(LeaseLost):
-        w2._worker(b).port.open_event(b, start_ns)
+        w2.building(b).port.open_event(b, start_ns)
     job = AssessmentJob(b, event_id, start_ns, start_ns + 30 * 10**9, attempt=1)
     with session_scope(sessions) as s:
-        assert w1._save(s, job, _result(b)) is not None
+        assert w1.jobs.write_result(s, job, _result(b)) is not None
     with session_scope(sessions) as s:
-        assert w1._save(s, job, _result(b)) is None  # a first run again: already assessed
-    w1._worker(b).port.close_event(event_id, start_ns + 30 * 10**9)  # must not undo assessed
+        assert (
+            w1.jobs.write_result(s, job, _result(b)) is None
+        )  # a first run again: already assessed
+    w1.building(b).port.close_event(event_id, start_ns + 30 * 10**9)  # must not undo assessed
     with session_scope(sessions) as s:
         assert s.get(Event, event_id).status == "assessed"
         assert s.scalar(select(func.count()).select_from(Assessment)) == 1
+    with session_scope(sessions) as s, unit_of_work(s):
         leases.release(s, [b], "w1", utc_now())
         assert leases.acquire(s, b, "w2", utc_now(), LEASE_S)
     rerun = AssessmentJob(b, event_id, start_ns, start_ns + 30 * 10**9, attempt=2)
     with session_scope(sessions) as s:
         with pytest.raises(LeaseLost):
-            w1._save(s, rerun, _result(b))
+            w1.jobs.write_result(s, rerun, _result(b))
     with session_scope(sessions) as s:
         assert s.scalar(select(func.count()).select_from(Assessment)) == 1

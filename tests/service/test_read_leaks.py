@@ -14,7 +14,9 @@ import itertools
 import json
 import re
 
-from service.store import repository
+from service.store.assessments import save_assessment
+from service.store.devices import hash_token
+from service.store.transactions import unit_of_work
 from tests.service.helpers import BUILDING, admin, bearer, device_doc, make_frame
 from tests.service.test_api_ingest import post_frames
 
@@ -81,12 +83,12 @@ def test_no_get_route_exposes_a_token_or_its_hash(app, client, sessions):
     # data through the tokens, so the stores behind the exports hold something of each
     for device_id, token in tokens.items():
         assert post_frames(client, token, [make_frame(device_id, 0)]).status_code == 200
-    with sessions() as session:
+    with sessions() as session, unit_of_work(session):
         for building in (BUILDING, OTHER):
             bid = building["building_id"]
-            repository.save_assessment(session, bid, assessment(building, ids[bid]))
+            save_assessment(session, bid, assessment(building, ids[bid]))
     secrets = {t.lower() for t in tokens.values()}
-    secrets |= {repository.hash_token(t) for t in tokens.values()}
+    secrets |= {hash_token(t) for t in tokens.values()}
     assert len(secrets) == 2 * len(tokens)
 
     fill = {"building_id": ["b17", "b18"], "device_id": sorted(tokens)}

@@ -12,7 +12,7 @@ from clients.replay import ReplayError, chunk_frames, noise_frame, replay, to_ns
 from service.demo import free_port
 from service.serve import Service
 from service.settings import Settings
-from service.store import repository
+from service.store.chunks import chunks_in_range
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.transport import MemoryTransport
 from service.wire import decode_frame, decode_payload
@@ -104,7 +104,7 @@ def stored_stamps(svc, device_id: str) -> np.ndarray:
     engine = make_engine(svc.settings.database_url)
     try:
         with session_scope(make_sessionmaker(engine)) as session:
-            chunks = repository.chunks_in_range(session, device_id)
+            chunks = chunks_in_range(session, device_id)
             return np.concatenate([decode_payload(c.payload, c.n_samples)[0] for c in chunks])
     finally:
         engine.dispose()

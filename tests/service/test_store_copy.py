@@ -8,8 +8,10 @@ import pytest
 from sqlalchemy import select, text
 from sqlalchemy.exc import IntegrityError, OperationalError
 
-from service.store import repository
+from service.store import sql
+from service.store.chunks import CHUNK_COLUMNS, chunk_frames
 from service.store.models import Chunk
+from service.store.transactions import commit_chunks
 from tests.service.helpers import make_frame, register
 
 A = "b17-f1-p01"
@@ -40,15 +42,15 @@ def test_copied_chunks_read_back_exactly(sessions, device):
     frames = [make_frame(A, seq, n=200) for seq in range(5)]
     received_at = datetime(2026, 12, 15, 10, 0, 0, 123456, tzinfo=UTC)
     with sessions() as session:
-        report = repository.store_chunks(session, A, frames, received_at=received_at)
+        report = commit_chunks(session, {A: frames}, received_at=received_at)[A]
     assert report.accepted == list(range(5))
     with sessions() as session:
         rows = session.execute(select(Chunk).order_by(Chunk.seq)).scalars().all()
-        got = [tuple(getattr(r, c) for c in repository.CHUNK_COLUMNS) for r in rows]
+        got = [tuple(getattr(r, c) for c in CHUNK_COLUMNS) for r in rows]
     assert got == [_row(f, received_at) for f in frames]
     # and what the workers read back is the same frame
     with sessions() as session:
-        back = repository.chunk_frames(session, [(A, 3)])[A][0]
+        back = chunk_frames(session, [(A, 3)])[A][0]
     assert back.payload() == frames[3].payload()
 
 
@@ -56,9 +58,9 @@ def test_a_key_stored_meanwhile_raises_sqlalchemys_integrity_error(sessions, dev
     frame = make_frame(A, 0)
     now = datetime.now(UTC)
     with sessions() as session:
-        repository.store_chunks(session, A, [frame])
+        commit_chunks(session, {A: [frame]})
     with sessions() as session, pytest.raises(IntegrityError):
-        repository._copy_rows(session, "chunks", repository.CHUNK_COLUMNS, [_row(frame, now)])
+        sql.copy_rows(session, "chunks", CHUNK_COLUMNS, [_row(frame, now)])
 
 
 def test_a_lost_connection_is_an_operational_error_and_leaves_the_pool_usable(sessions, device):
@@ -68,8 +70,8 @@ def test_a_lost_connection_is_an_operational_error_and_leaves_the_pool_usable(se
             other.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
         with pytest.raises(OperationalError) as raised:
             rows = [_row(make_frame(A, 0), datetime.now(UTC))]
-            repository._copy_rows(session, "chunks", repository.CHUNK_COLUMNS, rows)
+            sql.copy_rows(session, "chunks", CHUNK_COLUMNS, rows)
         assert raised.value.connection_invalidated
         session.rollback()
     with sessions() as session:  # a fresh connection stores
-        assert repository.store_chunks(session, A, [make_frame(A, 0)]).accepted == [0]
+        assert commit_chunks(session, {A: [make_frame(A, 0)]})[A].accepted == [0]

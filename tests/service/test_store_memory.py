@@ -1,7 +1,7 @@
 """SQLite's own memory stays bounded under the ingest's statements (issue 7, the soak's RSS).
 
 The ingest stores a batch with multi-row ``INSERT ... VALUES`` statements whose SQL text
-depends on the row count (:func:`service.store.repository._insert_rows`). The driver's
+depends on the row count (:func:`service.store.sql.insert_rows`). The driver's
 default statement cache (128 statements a connection) kept every such statement prepared,
 with the blobs last bound to it copied into SQLite's memory: 128 batches of payloads. The
 measure is SQLite's ``sqlite3_memory_used()`` (memory SQLite allocated and has not freed),

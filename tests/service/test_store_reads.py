@@ -1,31 +1,34 @@
-"""The worker's chunk reader (``repository.chunk_frames``) on SQLite and PostgreSQL: it gives
+"""The worker's chunk reader (``chunks.chunk_frames``) on SQLite and PostgreSQL: it gives
 back exactly what ingest stored, by key."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from service.store import repository
+from service.store.buildings import register_building
+from service.store.chunks import chunk_frames
 from service.store.db import session_scope
+from service.store.devices import register_device
+from service.store.transactions import commit_chunks, unit_of_work
 from tests.service.helpers import BUILDING, device_doc, make_frame
 
 
 def test_chunk_frames_returns_the_stored_chunks_of_the_keys_asked_for(sessions):
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
         for device_id in ("b17-f1-p01", "b17-f1-p02"):
-            repository.register_device(session, device_doc(device_id))
+            register_device(session, device_doc(device_id))
     stored = {
         "b17-f1-p01": [make_frame("b17-f1-p01", seq) for seq in (0, 1, 2, 3)],
         "b17-f1-p02": [make_frame("b17-f1-p02", seq, seed=100 + seq) for seq in (0, 1, 2)],
     }
     with session_scope(sessions) as session:
-        repository.store_chunks_of_devices(session, stored)
+        commit_chunks(session, stored)
     # seqs out of order, a seq stored only for the other device, keys that were never stored
     keys = [("b17-f1-p01", 3), ("b17-f1-p01", 1), ("b17-f1-p02", 2), ("b17-f1-p02", 3)]
     keys += [("b17-f1-p01", 9), ("b17-f1-p09", 0)]
     with session_scope(sessions) as session:
-        got = repository.chunk_frames(session, keys)
+        got = chunk_frames(session, keys)
     assert {d: [f.seq for f in frames] for d, frames in got.items()} == {
         "b17-f1-p01": [1, 3],
         "b17-f1-p02": [2],
@@ -39,4 +42,4 @@ def test_chunk_frames_returns_the_stored_chunks_of_the_keys_asked_for(sessions):
             np.testing.assert_array_equal(frame.acc_m_s2, original.acc_m_s2)
             assert (frame.device_id, frame.n) == (device_id, original.n)
     with session_scope(sessions) as session:
-        assert repository.chunk_frames(session, []) == {}
+        assert chunk_frames(session, []) == {}

@@ -16,9 +16,13 @@ import pytest
 from sqlalchemy import func, select
 
 from service import wire
-from service.store import repository
+from service.store.buildings import register_building
+from service.store.chunks import stored_seqs
 from service.store.db import session_scope
+from service.store.devices import register_device
 from service.store.models import Assessment, Device, Event
+from service.store.noise import latest_noise_profile, latest_noise_stats, store_noise
+from service.store.transactions import unit_of_work
 from service.transport import Ingestor, MemoryTransport, device_key
 from service.workers import WorkerConfig, Workers
 from service.workers.assessment import devices_on_probation
@@ -72,8 +76,8 @@ class StubChain:
 @pytest.fixture
 def rig(settings, sessions):
     """Building b17, the workers (synchronous), the memory transport, and a publisher."""
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
     clock, chain = Clock(), StubChain()
     config = WorkerConfig.from_settings(settings, idle_timeout_s=5.0, reassess_debounce_s=1.0)
     workers = Workers(sessions, config, assess_fn=chain, clock=clock)
@@ -94,8 +98,8 @@ def rig(settings, sessions):
     rig.tokens = {}
 
     def phone(device_id: str, floor: int, *, shaken: bool, seed: int):
-        with session_scope(sessions) as session:
-            _, token, _ = repository.register_device(session, device_doc(device_id, floor))
+        with session_scope(sessions) as session, unit_of_work(session):
+            _, token, _ = register_device(session, device_doc(device_id, floor))
         rig.tokens[device_id] = token
         n = round(DURATION_S * FS_HZ)
         rng = np.random.default_rng(seed)
@@ -238,7 +242,7 @@ def test_phones_on_probation_that_would_change_the_tag_raise_an_alert(rig, caplo
     }
     rig.play(phones, DURATION_S)
     rig.clock.now += 5.1
-    with caplog.at_level("WARNING", logger="service.workers.manager"):
+    with caplog.at_level("WARNING", logger="service.workers.jobs"):
         rig.workers.tick()
     assert events(rig.sessions)[0].status == "assessed"
     assert rig.workers.counts["probation_overruled"] == 1
@@ -310,7 +314,7 @@ def test_a_bad_token_on_the_memory_transport_stores_nothing(rig):
     outcome = rig.transport.publish(key, wire.encode_frame(chunks[0]), other)
     assert outcome.error is not None and outcome.error.code == "key_mismatch"
     with session_scope(rig.sessions) as session:
-        assert repository.stored_seqs(session, "b17-f0-p00") == []
+        assert stored_seqs(session, "b17-f0-p00") == []
     assert rig.workers.counts["chunks"] == 0
 
 
@@ -321,26 +325,24 @@ def test_devices_new_to_the_workers_get_their_latest_stored_noise_window(rig):
 
     noise_sd = {"b17-f0-p00": (0.01, 0.05), "b17-f1-p01": (0.02,), "b17-f2-p02": ()}
     chunks = {}
-    with session_scope(rig.sessions) as session:
+    with session_scope(rig.sessions) as session, unit_of_work(session):
         for device_id, sds in noise_sd.items():
             floor = int(device_id.split("-f")[1][0])
-            _, rig.tokens[device_id], _ = repository.register_device(
-                session, device_doc(device_id, floor)
-            )
+            _, rig.tokens[device_id], _ = register_device(session, device_doc(device_id, floor))
             for k, sd in enumerate(sds):  # the later window wins
                 acc = np.random.default_rng(k).normal(0.0, sd, size=(400, 3))
                 frame = wire.Frame(
                     wire.FrameKind.NOISE, device_id, 0, T0_NS + STEP_NS * np.arange(400), acc
                 )
                 when = datetime(2026, 1, 1, 0, k, tzinfo=UTC)
-                repository.store_noise(session, device_id, frame, received_at=when)
+                store_noise(session, device_id, frame, received_at=when)
             quiet = np.random.default_rng(9).normal(0.0, 0.01, size=(200, 3))
             chunks[device_id] = wire.Frame(
                 wire.FrameKind.CHUNK, device_id, 0, T0_NS + STEP_NS * np.arange(200), quiet
             )
-        stats = repository.latest_noise_stats(session, list(noise_sd))
+        stats = latest_noise_stats(session, list(noise_sd))
         for device_id in noise_sd:
-            profile = repository.latest_noise_profile(session, device_id)
+            profile = latest_noise_profile(session, device_id)
             if profile is None:
                 assert device_id not in stats
             else:

@@ -18,9 +18,12 @@ from sqlalchemy.exc import OperationalError
 from service import wire
 from service.demo import free_port
 from service.ratelimit import RateLimiter
-from service.store import repository
+from service.store.buildings import register_building
+from service.store.chunks import stored_seqs
 from service.store.db import make_engine, make_sessionmaker, session_scope
-from service.transport import DeliveryError, DeviceRef, Ingestor, device_key
+from service.store.devices import register_device
+from service.store.transactions import unit_of_work
+from service.transport import DeliveryError, DeviceRef, Ingestor, base, device_key
 from service.transport.zenoh_transport import ZenohSender, ZenohTransport, zenoh_config
 from tests.service.helpers import BUILDING, device_doc, make_frame
 
@@ -29,13 +32,11 @@ WAIT_S = 10.0
 
 @pytest.fixture
 def loopback(settings, sessions):
-    with session_scope(sessions) as session:
-        repository.register_building(session, BUILDING)
+    with session_scope(sessions) as session, unit_of_work(session):
+        register_building(session, BUILDING)
         tokens = {}
         for device_id, floor in (("b17-f1-p01", 1), ("b17-f2-p02", 2)):
-            _, tokens[device_id], _ = repository.register_device(
-                session, device_doc(device_id, floor)
-            )
+            _, tokens[device_id], _ = register_device(session, device_doc(device_id, floor))
     heard = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     service = ZenohTransport(
@@ -51,7 +52,7 @@ def loopback(settings, sessions):
 
 def stored(sessions, device_id: str) -> list[int]:
     with session_scope(sessions) as session:
-        return repository.stored_seqs(session, device_id)
+        return stored_seqs(session, device_id)
 
 
 def wait_for(predicate) -> bool:
@@ -141,8 +142,8 @@ def test_a_rotated_token_and_a_moved_device_are_seen_past_the_device_cache(loopb
     old = DeviceRef("b17-f1-p01", "b17", 1, tokens["b17-f1-p01"])
     phone.send_chunks(old, [make_frame("b17-f1-p01", 0)])
     assert wait_for(lambda: stored(sessions, "b17-f1-p01") == [0])  # cached now
-    with session_scope(sessions) as session:
-        _, new_token, created = repository.register_device(session, device_doc("b17-f1-p01", 3))
+    with session_scope(sessions) as session, unit_of_work(session):
+        _, new_token, created = register_device(session, device_doc("b17-f1-p01", 3))
     assert not created
     old_token_old_key = old
     new_token_old_key = DeviceRef("b17-f1-p01", "b17", 1, new_token)
@@ -185,7 +186,7 @@ def test_the_database_down_is_unavailable_to_the_sender_not_an_ingest_bug(
         raise OperationalError("INSERT", {}, ConnectionRefusedError("the database is down"))
 
     # the commit fails: the checked chunk is unavailable, the bad token stays invalid_token
-    monkeypatch.setattr(repository, "store_chunks_of_devices", down)
+    monkeypatch.setattr(base, "commit_chunks", down)
     messages = [
         (key, wire.encode_frame(make_frame("b17-f1-p01", 0)), device.token),
         (key, wire.encode_frame(make_frame("b17-f1-p01", 1)), "forged-token"),

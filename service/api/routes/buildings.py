@@ -13,8 +13,9 @@ from service.api.deps import SessionDep, SettingsDep
 from service.api.routes.devices import THROTTLED, EnrollmentDep
 from service.api.schemas import AssessmentDoc, AssessmentRecord, BuildingIn, BuildingOut, Tag
 from service.errors import InvalidInput, NotFound
-from service.store import repository
+from service.store import assessments, buildings
 from service.store.models import Assessment, Building
+from service.store.transactions import unit_of_work
 
 router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
 
@@ -70,7 +71,7 @@ def assessment_doc(assessment: Assessment, *, provenance: bool = False) -> Asses
 
 
 def _require_building(session, building_id: str) -> Building:
-    building = repository.get_building(session, building_id)
+    building = buildings.get_building(session, building_id)
     if building is None:
         raise NotFound(f"building {building_id!r} is not registered", code="unknown_building")
     return building
@@ -99,9 +100,10 @@ def register_building(
             f"known: {sorted(settings.drift_limits)}",
             code="unknown_structure_type",
         )
-    building, created = repository.register_building(session, body.model_dump(exclude_none=True))
+    with unit_of_work(session):
+        building, created = buildings.register_building(session, body.model_dump(exclude_none=True))
     response.status_code = 201 if created else 200
-    return building_out(building, repository.latest_assessment(session, building.building_id))
+    return building_out(building, assessments.latest_assessment(session, building.building_id))
 
 
 @router.get(
@@ -113,7 +115,7 @@ def list_buildings(
     session: SessionDep,
     tag: Annotated[Tag | None, Query(description="keep buildings whose latest tag is this")] = None,
 ) -> list[BuildingOut]:
-    return [building_out(b, a) for b, a in repository.list_buildings(session, tag=tag)]
+    return [building_out(b, a) for b, a in buildings.list_buildings(session, tag=tag)]
 
 
 @router.get(
@@ -124,7 +126,7 @@ def list_buildings(
 )
 def get_building(building_id: BuildingId, session: SessionDep) -> BuildingOut:
     building = _require_building(session, building_id)
-    return building_out(building, repository.latest_assessment(session, building_id))
+    return building_out(building, assessments.latest_assessment(session, building_id))
 
 
 @router.get(
@@ -142,7 +144,7 @@ def get_assessment(
     ] = False,
 ) -> AssessmentDoc:
     _require_building(session, building_id)
-    assessment = repository.latest_assessment(session, building_id)
+    assessment = assessments.latest_assessment(session, building_id)
     if assessment is None:
         raise NotFound(f"building {building_id!r} has no assessment yet", code="no_assessment")
     return assessment_doc(assessment, provenance=provenance)
@@ -167,7 +169,7 @@ def list_assessments(
 ) -> list[AssessmentRecord]:
     _require_building(session, building_id)
     start, end = time_window(starttime, endtime)
-    rows = repository.assessments_of_building(
+    rows = assessments.assessments_of_building(
         session, building_id, starttime=start, endtime=end, limit=limit
     )
     return [

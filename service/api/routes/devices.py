@@ -19,7 +19,8 @@ from service.api.deps import AdminDep, SessionDep, SettingsDep, admin_key_header
 from service.api.schemas import DeviceIn, DeviceOut, DeviceRegistered
 from service.errors import EnrollmentThrottled, NotFound
 from service.ratelimit import EnrollmentThrottle, RateLimiter
-from service.store import repository
+from service.store import devices
+from service.store.transactions import unit_of_work
 
 router = APIRouter(prefix="/v1/devices", tags=["devices"])
 
@@ -77,7 +78,10 @@ THROTTLED = {
     },
 )
 def register_device(body: DeviceIn, response: Response, session: SessionDep) -> DeviceRegistered:
-    device, token, created = repository.register_device(session, body.model_dump(exclude_none=True))
+    with unit_of_work(session):
+        device, token, created = devices.register_device(
+            session, body.model_dump(exclude_none=True)
+        )
     response.status_code = 201 if created else 200
     return DeviceRegistered(
         device_id=device.device_id,
@@ -98,7 +102,7 @@ def register_device(body: DeviceIn, response: Response, session: SessionDep) -> 
 def get_device(
     device_id: Annotated[str, Path(pattern=ID_PATTERN.pattern)], session: SessionDep
 ) -> DeviceOut:
-    device = repository.get_device(session, device_id)
+    device = devices.get_device(session, device_id)
     if device is None:
         raise NotFound(f"device {device_id!r} is not registered", code="unknown_device")
     return DeviceOut(

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from service.api.deps import SessionDep
 from service.api.routes.buildings import BuildingFilter, EndTime, Limit, StartTime, time_window
 from service.api.schemas import EventOut
-from service.store import repository
+from service.store import events as event_store
 
 router = APIRouter(prefix="/v1/events", tags=["events"])
 
@@ -27,7 +27,7 @@ def list_events(
     limit: Limit = 100,
 ) -> list[EventOut]:
     start, end = time_window(starttime, endtime)
-    events = repository.list_events(
+    events = event_store.list_events(
         session, starttime=start, endtime=end, building_id=building_id, limit=limit
     )
     return [

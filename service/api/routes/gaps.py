@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field
 from pipeline.contract import ID_PATTERN
 from service.api.deps import AdminDep, SessionDep
 from service.errors import NotFound
-from service.store import gaps, repository
+from service.store import devices, gaps
 
 router = APIRouter(prefix="/v1/devices", tags=["devices"])
 
@@ -65,7 +65,7 @@ def device_gaps(
     session: SessionDep,
     limit: Annotated[int, Query(ge=1, le=gaps.REPORT_LIMIT)] = 100,
 ) -> StreamReportOut:
-    if repository.get_device(session, device_id) is None:
+    if devices.get_device(session, device_id) is None:
         raise NotFound(f"device {device_id!r} is not registered", code="unknown_device")
     report = gaps.stream_report(session, device_id, limit=limit)
     return StreamReportOut(

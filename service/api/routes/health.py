@@ -20,8 +20,7 @@ from service import migrations
 from service.api.deps import SessionDep
 from service.api.schemas import Health, IsoTime
 from service.errors import ServiceUnavailable
-from service.store import repository
-from service.store.db import storage_alarm
+from service.store.db import ping, storage_alarm
 
 router = APIRouter(tags=["health"])
 
@@ -54,7 +53,7 @@ def healthz() -> Health:
 def readyz(request: Request, session: SessionDep) -> Readiness:
     head = request.app.state.schema_head
     try:
-        repository.ping(session)
+        ping(session)
         revision = migrations.current_revision(session.connection())
     except SQLAlchemyError as exc:
         raise ServiceUnavailable(
