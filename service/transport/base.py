@@ -14,7 +14,7 @@ with a JSON :meth:`Ingestor.status` document (stored seqs as ranges, whether a
 noise window is stored, the device's latest refusals).
 
 :class:`Ingestor` is the one ingest path of a message transport: token,
-key and frame checks, then :func:`service.store.repository.store_chunks` /
+key and frame checks, then :func:`service.store.transactions.commit_chunks` /
 ``store_noise`` and the app's ingest listeners, i.e. the same store calls and
 the same listener list as ``POST /v1/ingest/*``, so durability (committed
 before the listeners hear of it) and idempotency by ``(device_id, seq)`` are
@@ -55,9 +55,12 @@ from service.errors import (
 )
 from service.ratelimit import RateLimiter
 from service.settings import Settings
-from service.store import repository
+from service.store.chunks import stored_seqs
 from service.store.db import is_storage_full, session_scope
+from service.store.devices import TokenDevice, device_for_token, devices_for_tokens
 from service.store.models import Device
+from service.store.noise import latest_noise_profile, store_noise
+from service.store.transactions import commit_chunks, unit_of_work
 from service.wire import Frame, FrameKind
 
 log = logging.getLogger(__name__)
@@ -135,7 +138,7 @@ class DeviceInfo:
         return cls(device.device_id, device.building_id, device.floor, device.nominal_rate_hz)
 
 
-DeviceT = TypeVar("DeviceT", Device, repository.TokenDevice)
+DeviceT = TypeVar("DeviceT", Device, TokenDevice)
 """A device the checks read ``device_id``, ``building_id`` and ``floor`` of."""
 
 IngestNotify = Callable[[Device, Sequence[Frame]], None]
@@ -185,8 +188,8 @@ class CheckedBatch:
 
     outcomes: list[IngestOutcome]
     """One per message, in order; those refused already carry their ``error``."""
-    chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
-    noise: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
+    chunks: list[tuple[IngestOutcome, TokenDevice, Frame]] = field(default_factory=list)
+    noise: list[tuple[IngestOutcome, TokenDevice, Frame]] = field(default_factory=list)
     settled: set[int] = field(default_factory=set)
     """Ids of the outcomes of committed noise windows (which list no seq)."""
 
@@ -219,7 +222,7 @@ class Ingestor:
         self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
         self._logged: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
-        self._devices: dict[str, repository.TokenDevice] = {}
+        self._devices: dict[str, TokenDevice] = {}
         """Devices by token hash, reused while the store agrees (``devices_for_tokens``)."""
         self._keys: dict[str, DataKey] = {}
         """Parsed keys that passed :func:`parse_key` (a phone publishes on the same few)."""
@@ -238,7 +241,7 @@ class Ingestor:
         Each message is checked and gets the outcome :meth:`handle` would give it
         alone, but the tokens are looked up in one query and the chunks of all
         messages are committed in one transaction
-        (:func:`~service.store.repository.store_chunks_of_devices`): one commit
+        (:func:`~service.store.transactions.commit_chunks`): one commit
         (one fsync) per batch instead of per chunk. Counts, refusal memory and
         the listeners hear of a chunk only after that commit.
 
@@ -272,14 +275,14 @@ class Ingestor:
                 kept.clear()
         try:
             with session_scope(self.sessions) as session:
-                devices = repository.devices_for_tokens(
+                devices = devices_for_tokens(
                     session, {t for _, _, t in messages if t}, self._devices
                 )
         except OperationalError as exc:
             self._unavailable(batch, exc)
             return batch
         refused: dict[int, ServiceError] = {}
-        admitted: dict[FrameKind, list[tuple[int, repository.TokenDevice, bytes]]] = {
+        admitted: dict[FrameKind, list[tuple[int, TokenDevice, bytes]]] = {
             FrameKind.CHUNK: [],
             FrameKind.NOISE: [],
         }
@@ -326,7 +329,8 @@ class Ingestor:
             with session_scope(self.sessions) as session:
                 for outcome, device, frame in batch.noise:
                     try:
-                        repository.store_noise(session, device.device_id, frame)
+                        with unit_of_work(session):
+                            store_noise(session, device.device_id, frame)
                     except (ServiceError, ValueError) as exc:
                         self._fail(outcome, _refusal(exc))
                         continue
@@ -359,8 +363,8 @@ class Ingestor:
         key: str,
         payload: bytes,
         token: str | None,
-        devices: dict[str, repository.TokenDevice],
-    ) -> tuple[repository.TokenDevice, FrameKind]:
+        devices: dict[str, TokenDevice],
+    ) -> tuple[TokenDevice, FrameKind]:
         """The checks of one message before its frame is decoded, in order: size, key,
         token, rate; the token's device and the kind of frame the key takes."""
         limit = self.settings.max_request_bytes
@@ -390,7 +394,7 @@ class Ingestor:
         self,
         outcome: IngestOutcome,
         kind: FrameKind,
-        device: repository.TokenDevice,
+        device: TokenDevice,
         frame: Frame,
         now_ns: int,
     ) -> None:
@@ -418,7 +422,7 @@ class Ingestor:
     def _store(
         self,
         session: Session,
-        chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]],
+        chunks: list[tuple[IngestOutcome, TokenDevice, Frame]],
         fresh: dict[str, tuple[Device, list[Frame]]],
     ) -> None:
         """Commit the checked chunks of a batch together and fill in their outcomes."""
@@ -426,7 +430,7 @@ class Ingestor:
         for _, device, frame in chunks:
             by_device.setdefault(device.device_id, []).append(frame)
         try:
-            reports = repository.store_chunks_of_devices(session, by_device)
+            reports = commit_chunks(session, by_device)
         except ServiceError as exc:  # stored concurrently past the retries: nothing committed
             for outcome, _, _ in chunks:
                 self._fail(outcome, exc)
@@ -512,10 +516,10 @@ class Ingestor:
         try:
             with session_scope(self.sessions) as session:
                 device = self._authorise(
-                    where, token, repository.device_for_token(session, token) if token else None
+                    where, token, device_for_token(session, token) if token else None
                 )
-                seqs = repository.stored_seqs(session, device.device_id)
-                noise = repository.latest_noise_profile(session, device.device_id) is not None
+                seqs = stored_seqs(session, device.device_id)
+                noise = latest_noise_profile(session, device.device_id) is not None
         except OperationalError as exc:
             raise ServiceUnavailable(
                 f"the database is unavailable ({_reason(exc)}); ask again later"

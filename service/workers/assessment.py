@@ -30,7 +30,9 @@ from sqlalchemy.orm import Session
 
 from pipeline import io
 from pipeline.units import NS_PER_S
-from service.store import repository
+from service.store.buildings import get_building
+from service.store.chunks import chunks_in_range
+from service.store.devices import devices_of_building
 from service.wire import decode_payload
 
 
@@ -38,14 +40,14 @@ def load_reading(
     session: Session, building_id: str, start_ns: int, end_ns: int
 ) -> io.FolderReading:
     """The building's stored data of ``[start_ns, end_ns]`` as the chain's input."""
-    row = repository.get_building(session, building_id)
+    row = get_building(session, building_id)
     if row is None:
         raise ValueError(f"building {building_id!r} is not registered")
     building = io.Building.from_dict(row.doc)
     recordings: list[io.PhoneRecording] = []
     failures: list[tuple[str, str]] = []
     failed_metadata: dict[str, io.PhoneMetadata] = {}  # so a failed phone is named on its floor
-    for device in repository.devices_of_building(session, building_id):
+    for device in devices_of_building(session, building_id):
         try:
             metadata = io.PhoneMetadata.from_dict(
                 device.doc,
@@ -56,7 +58,7 @@ def load_reading(
         except ValueError as exc:
             failures.append((device.device_id, str(exc)))
             continue
-        chunks = repository.chunks_in_range(session, device.device_id, start_ns, end_ns)
+        chunks = chunks_in_range(session, device.device_id, start_ns, end_ns)
         if not chunks:
             failures.append((device.device_id, "no data stored in the event window"))
             failed_metadata[device.device_id] = metadata
@@ -103,7 +105,7 @@ def devices_on_probation(
         return {}
     start_s = start_ns / NS_PER_S
     out = {}
-    for device in repository.devices_of_building(session, building_id):
+    for device in devices_of_building(session, building_id):
         lead_s = start_s - device.placed_at.timestamp()
         if lead_s < probation_s:
             when = (

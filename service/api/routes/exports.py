@@ -28,7 +28,9 @@ from service.api.routes.buildings import (
 )
 from service.api.schemas import Tag
 from service.errors import InvalidInput, NotFound
-from service.store import repository
+from service.store.assessments import latest_assessment
+from service.store.buildings import get_building, list_buildings
+from service.store.events import list_events
 from service.store.models import Assessment, Building, Event
 
 router = APIRouter(tags=["exports"])
@@ -122,7 +124,7 @@ def assessments_geojson(
     session: SessionDep,
     tag: Annotated[Tag | None, Query(description="keep buildings whose latest tag is this")] = None,
 ) -> JSONResponse:
-    rows = repository.list_buildings(session, tag=tag)
+    rows = list_buildings(session, tag=tag)
     doc = exports.assessments_geojson(
         exports.AssessedBuilding(
             building=b.doc,
@@ -153,7 +155,7 @@ def events_quakeml(
     limit: Limit = 100,
 ) -> Response:
     start, end = time_window(starttime, endtime)
-    events = repository.list_events(
+    events = list_events(
         session, starttime=start, endtime=end, building_id=building_id, limit=limit
     )
     newest: dict[int, Assessment] = {}
@@ -189,10 +191,10 @@ def events_quakeml(
 def _records(
     session: Session, building_id: str, source: FloorRecordsSource
 ) -> tuple[Building, exports.FloorRecords]:
-    building = repository.get_building(session, building_id)
+    building = get_building(session, building_id)
     if building is None:
         raise NotFound(f"building {building_id!r} is not registered", code="unknown_building")
-    assessment = repository.latest_assessment(session, building_id)
+    assessment = latest_assessment(session, building_id)
     if assessment is None:
         raise NotFound(f"building {building_id!r} has no assessment yet", code="no_assessment")
     records = source(session, assessment)

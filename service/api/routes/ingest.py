@@ -33,9 +33,10 @@ from service.api.schemas import IngestResult, NoiseResult, RejectedSeq
 from service.errors import Forbidden, TooManyRequests, UnsupportedMediaType, WireError
 from service.ratelimit import RateLimiter
 from service.settings import Settings
-from service.store import repository
 from service.store.group_commit import GroupCommitter
 from service.store.models import Device
+from service.store.noise import store_noise
+from service.store.transactions import unit_of_work
 from service.wire import Frame, FrameKind
 
 router = APIRouter(prefix="/v1/ingest", tags=["ingest"])
@@ -215,7 +216,8 @@ def ingest_noise(
         frame = wire.decode_frame(body, max_samples=settings.max_noise_samples)
     _check_frames([frame], FrameKind.NOISE, device, settings, now_ns)
     _rate_limit(request, device, 1)
-    profile = repository.store_noise(session, device.device_id, frame)
+    with unit_of_work(session):
+        profile = store_noise(session, device.device_id, frame)
     _notify(request, device, [frame])
     return NoiseResult(
         device_id=device.device_id,
