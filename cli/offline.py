@@ -104,8 +104,8 @@ def _result_line(result: dict) -> str:
 
 
 def cmd_slip(args: argparse.Namespace) -> int:
-    from pipeline.preprocess import slip_mask_rows
     from pipeline.io import read_recording
+    from pipeline.preprocess import slip_mask_rows
 
     params = {}
     if args.method == "threshold":

@@ -50,4 +50,4 @@ assert main(["validate", {str(tmp_path)!r}]) == 1  # an empty folder is no contr
 
 
 def test_the_probe_sees_the_server_when_it_is_loaded():
-    assert "sqlalchemy" in server_modules_after("import service.store.repository")
+    assert "sqlalchemy" in server_modules_after("import service.store.chunks")

@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 
 from service.errors import Unauthorized
 from service.settings import Settings
-from service.store import repository
+from service.store.devices import device_for_token
 from service.store.models import Device
 from service.transport.checks import known_device
 
@@ -95,7 +95,7 @@ def current_device(
     """The device whose bearer token the request carries; 401 when none or unknown."""
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise Unauthorized("an 'Authorization: Bearer <device token>' header is required")
-    return known_device(repository.device_for_token(session, credentials.credentials))
+    return known_device(device_for_token(session, credentials.credentials))
 
 
 AdminDep = Depends(require_admin)

@@ -10,7 +10,7 @@ when the two disagree):
 ``noise_profiles``  pre-event stationary noise windows a device sent, with per-axis
                     mean and standard deviation and the raw window;
 ``chunks``          every accepted chunk, keyed by ``(device_id, seq)``, the payload
-                    in the wire's stored layout (:func:`service.wire.decode_payload`);
+                    in the wire's stored layout (:func:`protocol.wire.decode_payload`);
 ``events``          detected events of a building (start, end, status);
 ``assessments``     CONTRACT §3 results of an event, with the chain's provenance.
 ``building_leases`` which worker owns a building (``quaketag worker``), until when.

@@ -2,7 +2,7 @@
 
 :class:`Ingestor` is the one ingest path of a message transport (zenoh, memory):
 the checks of :mod:`service.transport.checks` on messages keyed as
-:mod:`protocol.keys` says, then :func:`service.store.repository.store_chunks` /
+:mod:`protocol.keys` says, then :func:`service.store.transactions.commit_chunks` /
 ``store_noise`` and the app's ingest listeners, i.e. the same store calls and
 the same listener list as ``POST /v1/ingest/*``, so durability (committed
 before the listeners hear of it) and idempotency by ``(device_id, seq)`` are
@@ -33,9 +33,12 @@ from protocol.wire import Frame, FrameKind
 from service.errors import ServiceUnavailable
 from service.ratelimit import RateLimiter
 from service.settings import Settings
-from service.store import repository
+from service.store.chunks import stored_seqs
 from service.store.db import is_storage_full, session_scope
+from service.store.devices import TokenDevice, device_for_token, devices_for_tokens
 from service.store.models import Device
+from service.store.noise import latest_noise_profile, store_noise
+from service.store.transactions import commit_chunks, unit_of_work
 from service.transport.checks import (
     MESSAGE_WORDING,
     authorise,
@@ -103,8 +106,8 @@ class CheckedBatch:
 
     outcomes: list[IngestOutcome]
     """One per message, in order; those refused already carry their ``error``."""
-    chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
-    noise: list[tuple[IngestOutcome, repository.TokenDevice, Frame]] = field(default_factory=list)
+    chunks: list[tuple[IngestOutcome, TokenDevice, Frame]] = field(default_factory=list)
+    noise: list[tuple[IngestOutcome, TokenDevice, Frame]] = field(default_factory=list)
     settled: set[int] = field(default_factory=set)
     """Ids of the outcomes of committed noise windows (which list no seq)."""
 
@@ -137,7 +140,7 @@ class Ingestor:
         self._rejections: OrderedDict[str, deque[dict[str, Any]]] = OrderedDict()
         self._logged: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
-        self._devices: dict[str, repository.TokenDevice] = {}
+        self._devices: dict[str, TokenDevice] = {}
         """Devices by token hash, reused while the store agrees (``devices_for_tokens``)."""
         self._keys: dict[str, DataKey] = {}
         """Parsed keys that passed :func:`parse_key` (a phone publishes on the same few)."""
@@ -156,7 +159,7 @@ class Ingestor:
         Each message is checked and gets the outcome :meth:`handle` would give it
         alone, but the tokens are looked up in one query and the chunks of all
         messages are committed in one transaction
-        (:func:`~service.store.repository.store_chunks_of_devices`): one commit
+        (:func:`~service.store.transactions.commit_chunks`): one commit
         (one fsync) per batch instead of per chunk. Counts, refusal memory and
         the listeners hear of a chunk only after that commit.
 
@@ -190,14 +193,14 @@ class Ingestor:
                 kept.clear()
         try:
             with session_scope(self.sessions) as session:
-                devices = repository.devices_for_tokens(
+                devices = devices_for_tokens(
                     session, {t for _, _, t in messages if t}, self._devices
                 )
         except OperationalError as exc:
             self._unavailable(batch, exc)
             return batch
         refused: dict[int, ServiceError] = {}
-        admitted: dict[FrameKind, list[tuple[int, repository.TokenDevice, bytes]]] = {
+        admitted: dict[FrameKind, list[tuple[int, TokenDevice, bytes]]] = {
             FrameKind.CHUNK: [],
             FrameKind.NOISE: [],
         }
@@ -244,7 +247,8 @@ class Ingestor:
             with session_scope(self.sessions) as session:
                 for outcome, device, frame in batch.noise:
                     try:
-                        repository.store_noise(session, device.device_id, frame)
+                        with unit_of_work(session):
+                            store_noise(session, device.device_id, frame)
                     except (ServiceError, ValueError) as exc:
                         self._fail(outcome, _refusal(exc))
                         continue
@@ -277,8 +281,8 @@ class Ingestor:
         key: str,
         payload: bytes,
         token: str | None,
-        devices: dict[str, repository.TokenDevice],
-    ) -> tuple[repository.TokenDevice, FrameKind]:
+        devices: dict[str, TokenDevice],
+    ) -> tuple[TokenDevice, FrameKind]:
         """The checks of one message before its frame is decoded, in order: size, key,
         token, rate (:mod:`service.transport.checks`); the token's device and the kind of
         frame the key takes."""
@@ -300,7 +304,7 @@ class Ingestor:
         self,
         outcome: IngestOutcome,
         kind: FrameKind,
-        device: repository.TokenDevice,
+        device: TokenDevice,
         frame: Frame,
         now_ns: int,
     ) -> None:
@@ -312,7 +316,7 @@ class Ingestor:
     def _store(
         self,
         session: Session,
-        chunks: list[tuple[IngestOutcome, repository.TokenDevice, Frame]],
+        chunks: list[tuple[IngestOutcome, TokenDevice, Frame]],
         fresh: dict[str, tuple[Device, list[Frame]]],
     ) -> None:
         """Commit the checked chunks of a batch together and fill in their outcomes."""
@@ -320,7 +324,7 @@ class Ingestor:
         for _, device, frame in chunks:
             by_device.setdefault(device.device_id, []).append(frame)
         try:
-            reports = repository.store_chunks_of_devices(session, by_device)
+            reports = commit_chunks(session, by_device)
         except ServiceError as exc:  # stored concurrently past the retries: nothing committed
             for outcome, _, _ in chunks:
                 self._fail(outcome, exc)
@@ -391,10 +395,10 @@ class Ingestor:
         try:
             with session_scope(self.sessions) as session:
                 device = authorise(
-                    where, token, repository.device_for_token(session, token) if token else None
+                    where, token, device_for_token(session, token) if token else None
                 )
-                seqs = repository.stored_seqs(session, device.device_id)
-                noise = repository.latest_noise_profile(session, device.device_id) is not None
+                seqs = stored_seqs(session, device.device_id)
+                noise = latest_noise_profile(session, device.device_id) is not None
         except OperationalError as exc:
             raise ServiceUnavailable(
                 f"the database is unavailable ({_reason(exc)}); ask again later"

@@ -35,9 +35,10 @@ from service.api.deps import BodyDep, DeviceDep, NowNsDep, SessionDep, SettingsD
 from service.api.schemas import IngestResult, NoiseResult, RejectedSeq
 from service.errors import UnsupportedMediaType
 from service.settings import Settings
-from service.store import repository
 from service.store.group_commit import GroupCommitter
 from service.store.models import Device
+from service.store.noise import store_noise
+from service.store.transactions import unit_of_work
 from service.transport.checks import HTTP_WORDING, check_frames, check_rate
 
 router = APIRouter(tags=["ingest"])
@@ -193,7 +194,8 @@ def ingest_noise(
     else:
         frame = wire.decode_frame(body, max_samples=settings.max_noise_samples)
     _checked(request, [frame], FrameKind.NOISE, device, settings, now_ns)
-    profile = repository.store_noise(session, device.device_id, frame)
+    with unit_of_work(session):
+        profile = store_noise(session, device.device_id, frame)
     _notify(request, device, [frame])
     return NoiseResult(
         device_id=device.device_id,
