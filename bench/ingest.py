@@ -718,7 +718,7 @@ def machine_text(m: dict) -> str:
 # ----------------------------------------------------------------------------- report
 
 
-def _spread(run: dict) -> str:
+def spread_text(run: dict) -> str:
     """`` (0.12-0.18 over 5 runs)`` for a run saved as the median of several, else nothing."""
     repeats = run.get("repeats", [])
     if len(repeats) < 2:
@@ -772,7 +772,7 @@ def markdown(runs: dict[str, dict]) -> str:
         lines.append(
             f"| {key} | {r['phones']} x {r['seconds']} | "
             f"{r['sent']} | {r['stored']} | {r['lost']} | **{r['chunks_per_s']:.0f}** | "
-            f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f}{_spread(r)} | {verdict(r)} | "
+            f"{r['raw_chunks_per_s']:.0f} | {r['ratio']:.2f}{spread_text(r)} | {verdict(r)} | "
             f"{_measured(r, 'end_to_end_chunks_per_s')} | "
             f"{_measured(r, 'serve_cpu_us_per_chunk')} | "
             f"{start:.0f} -> {end:.0f} ({peak:.0f}) | {r['rss_mib_per_1000_phones']:.1f} |"

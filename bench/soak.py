@@ -335,7 +335,7 @@ class CommitPoller(threading.Thread):
         self.engine, self.index, self.send_s, self.commit_s = engine, index, send_s, commit_s
         self.stop, self.low, self.polls, self.errors = threading.Event(), 0, 0, []
 
-    def _since(self, now: float) -> float:
+    def since(self, now: float) -> float:
         """The oldest send still unseen minus a margin; sends older than ``SEEN_WINDOW_S`` drop."""
         while self.low < len(self.send_s):
             sent = ~np.isnan(self.send_s[self.low])
@@ -356,7 +356,7 @@ class CommitPoller(threading.Thread):
 
         with self.engine.connect() as conn:
             while not self.stop.is_set():
-                since = datetime.fromtimestamp(self._since(time.time()), UTC)
+                since = datetime.fromtimestamp(self.since(time.time()), UTC)
                 try:
                     rows = conn.execute(
                         select(Chunk.device_id, Chunk.seq).where(Chunk.received_at >= since)

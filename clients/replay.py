@@ -271,7 +271,7 @@ def replay(
         raise ReplayError(str(exc)) from exc
     try:
         _send_all(sender, phones, transport, speed, batch_s, clock, sleep)
-        _confirm_all(sender, phones, transport)
+        confirm_all(sender, phones, transport)
     except DeliveryError as exc:
         raise ReplayError(str(exc)) from exc
     finally:
@@ -325,7 +325,7 @@ def _send_all(sender: Sender, phones, transport, speed, batch_s, clock, sleep) -
             sender.send_chunks(phone.device, frames)
 
 
-def _confirm_all(sender: Sender, phones: list[Phone], transport: str) -> None:
+def confirm_all(sender: Sender, phones: list[Phone], transport: str) -> None:
     problems = []
     for p in phones:
         seqs = {f.seq for f in p.chunks}

@@ -56,6 +56,11 @@ class RateLimiter:
     def enabled(self) -> bool:
         return self.rate > 0
 
+    def refill(self, key: str) -> None:
+        """Give ``key`` a full bucket again (an operator lifting a lock-out)."""
+        with self._lock:
+            self._buckets.pop(key, None)
+
     def take(self, key: str, cost: float = 1.0) -> float | None:
         """Spend ``cost`` from ``key``'s bucket: None if allowed, else seconds to wait.
 

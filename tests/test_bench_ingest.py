@@ -124,10 +124,10 @@ def test_repeated_runs_keep_the_median_ratio_and_any_loss_fails_the_target():
     chosen = ingest.median_run(runs)
     assert chosen["chunks_per_s"] == 26_000  # ratios 0.12, 0.30, 0.26: the middle one
     assert [r["ratio"] for r in chosen["repeats"]] == [0.12, 0.30, 0.26]  # in the order run
-    assert ingest._spread(chosen) == " (0.12-0.30 over 3 runs)"
+    assert ingest.spread_text(chosen) == " (0.12-0.30 over 3 runs)"
     assert ingest.verdict(chosen).startswith("missed")  # its own run lost 3
     chosen = ingest.median_run([doc(26_000, 100_000), doc(27_000, 100_000, lost=1)])
     assert chosen["chunks_per_s"] == 26_000 and chosen["lost"] == 0  # the lower middle
     assert ingest.verdict(chosen).startswith("missed")  # the other run lost one
     assert ingest.verdict(ingest.median_run([doc(26_000, 100_000)])).startswith("met")
-    assert ingest._spread(ingest.median_run([doc(26_000, 100_000)])) == ""
+    assert ingest.spread_text(ingest.median_run([doc(26_000, 100_000)])) == ""

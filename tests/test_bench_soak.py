@@ -216,14 +216,14 @@ def test_poll_window_starts_at_the_oldest_unseen_send():
     send[0] = [now - 3.0, now - 2.9]
     commit[0] = [now - 2.8, np.nan]
     send[1, 0] = now - 2.0  # second 1 half sent
-    assert poller._since(now) == pytest.approx(now - 2.9 - 0.5)
+    assert poller.since(now) == pytest.approx(now - 2.9 - 0.5)
     commit[0, 1] = now - 1.0
-    assert poller._since(now) == pytest.approx(now - 2.0 - 0.5)
+    assert poller.since(now) == pytest.approx(now - 2.0 - 0.5)
     commit[1, 0] = now - 1.5
-    assert poller._since(now) == pytest.approx(now - 0.5)  # every sent chunk seen
+    assert poller.since(now) == pytest.approx(now - 0.5)  # every sent chunk seen
     assert poller.low == 1
     send[1, 1], send[2] = now - 100.0, [now - 1.0, now - 1.0]  # stale: leaves the window
-    assert poller._since(now) == pytest.approx(now - 1.5)
+    assert poller.since(now) == pytest.approx(now - 1.5)
     assert poller.low == 2
 
 

@@ -125,7 +125,7 @@ def test_clough_penzien_filter_matches_its_transfer_function():
     fs = 100.0
     p = gm.CloughPenzien()
     noise = np.random.default_rng(0).standard_normal(2**18)
-    out = gm._clough_penzien_filter(noise, fs, p)
+    out = gm.clough_penzien_filter(noise, fs, p)
     f, psd = signal.welch(out, fs=fs, nperseg=4096)
     w = 2 * math.pi * f
     kt = (p.omega_g**4 + (2 * p.zeta_g * p.omega_g * w) ** 2) / (

@@ -254,7 +254,7 @@ def stochastic_ground_motion(
     n = round(duration_s * fs)
     t = np.arange(n) / fs
     noise = rng.standard_normal(n)
-    filtered = _clough_penzien_filter(noise, fs, spectrum)
+    filtered = clough_penzien_filter(noise, fs, spectrum)
     if high_cut_hz < 0.5 * fs:
         sos = signal.butter(4, high_cut_hz, fs=fs, output="sos")
         filtered = signal.sosfiltfilt(sos, filtered)
@@ -264,7 +264,7 @@ def stochastic_ground_motion(
     return GroundMotion(f"stochastic-seed{seed}", 1.0 / fs, acc)
 
 
-def _clough_penzien_filter(noise: np.ndarray, fs: float, p: CloughPenzien) -> np.ndarray:
+def clough_penzien_filter(noise: np.ndarray, fs: float, p: CloughPenzien) -> np.ndarray:
     # H(s) = (2 zg wg s + wg^2)/(s^2 + 2 zg wg s + wg^2) * s^2/(s^2 + 2 zf wf s + wf^2)
     num = np.polymul([2 * p.zeta_g * p.omega_g, p.omega_g**2], [1.0, 0.0, 0.0])
     den = np.polymul(

@@ -152,7 +152,7 @@ def decode_many(
     for length, rows in by_length.items():
         if length > HEADER.size:
             try:
-                _decode_rows(bufs, rows, length, max_samples, out)
+                decode_rows(bufs, rows, length, max_samples, out)
             except Exception:  # a bug here must not cost the batch: those rows one by one
                 log.exception(
                     "decode_many: %d buffer(s) of %d bytes decoded one by one", len(rows), length
@@ -170,7 +170,7 @@ def decode_many(
     return out  # type: ignore[return-value]  # every slot is filled above
 
 
-def _decode_rows(
+def decode_rows(
     bufs: Sequence[bytes],
     rows: list[int],
     length: int,

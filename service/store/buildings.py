@@ -12,7 +12,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline import contract
-from service.errors import Conflict, InvalidInput
+from protocol.errors import InvalidInput
+from service.errors import Conflict
 from service.store import sql
 from service.store.assessments import latest_assessments
 from service.store.models import Assessment, Building

@@ -15,7 +15,8 @@ from datetime import datetime
 from sqlalchemy import delete, or_, select
 from sqlalchemy.orm import Session
 
-from protocol.wire import Frame, FrameKind, WireError
+from protocol.errors import WireError
+from protocol.wire import Frame, FrameKind
 from service.errors import Forbidden
 from service.store import sql
 from service.store.models import Chunk, Device, utc_now

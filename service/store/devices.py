@@ -18,7 +18,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from pipeline import contract
-from service.errors import Conflict, InvalidInput, NotFound
+from protocol.errors import InvalidInput
+from service.errors import Conflict, NotFound
 from service.store import sql
 from service.store.models import Building, Device, utc_now
 

@@ -13,7 +13,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from protocol.wire import Frame, FrameKind, WireError
+from protocol.errors import WireError
+from protocol.wire import Frame, FrameKind
 from service.errors import Forbidden
 from service.store import sql
 from service.store.models import NoiseProfile, utc_now

@@ -81,7 +81,7 @@ def test_the_ip_and_the_credential_have_separate_buckets(app, client):
     assert client.post("/v1/devices", json=device_doc(), headers=admin()).status_code == 201
     assert client.post("/v1/devices", json=device_doc(), headers=admin()).status_code == 429
     # another client IP still reaches the admin check; the same credential is spent anyway
-    state.limiter._buckets.pop("ip:testclient")
+    state.limiter.refill("ip:testclient")
     r = client.post("/v1/devices", json=device_doc(), headers=admin())
     assert r.status_code == 429
     assert "admin credential" in r.json()["detail"]

@@ -19,7 +19,7 @@
   its retry budget, against a real HTTP server that answers 503 twice.
 - C4: the service's zenoh peer is closed and opened again on its endpoint
   while a phone publishes; the replay client's confirm-and-resend
-  (:func:`clients.replay._confirm_all`) gets every chunk stored, none twice.
+  (:func:`clients.replay.confirm_all`) gets every chunk stored, none twice.
 
 The two process tests run on one backend each, to keep the file near 90 s on
 a 2-core machine: C1 on PostgreSQL (the deployment's database), C2 on SQLite
@@ -47,7 +47,7 @@ from sqlalchemy.engine import make_url
 
 from clients.replay import (
     Phone,
-    _confirm_all,
+    confirm_all,
     phones_for,
     read_recordings,
     replay,
@@ -537,7 +537,7 @@ def test_phones_resume_after_the_zenoh_peer_restarts(settings, sessions, monkeyp
                 assert time.monotonic() < deadline, "the phone did not reconnect in 20 s"
                 time.sleep(0.1)
         phone.send_chunks(device, frames[20:])
-        _confirm_all(phone, [Phone(device, None, frames)], "zenoh")  # resends what is missing
+        confirm_all(phone, [Phone(device, None, frames)], "zenoh")  # resends what is missing
         assert n_stored(sessions, "b17-f1-p01") == list(range(30))
         assert ingestor.counts["stored"] == 30
     finally:

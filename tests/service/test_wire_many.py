@@ -154,7 +154,7 @@ def test_a_failure_of_the_batch_path_falls_back_to_one_by_one(monkeypatch, caplo
         out[rows[0]] = "half-done"  # what a bug might leave behind
         raise IndexError("a bug")
 
-    monkeypatch.setattr(binary, "_decode_rows", broken)
+    monkeypatch.setattr(binary, "decode_rows", broken)
     got = wire.decode_many(bufs)
     for buf, frame in zip(bufs, got, strict=True):
         assert_same(frame, reference(buf, wire.HARD_MAX_SAMPLES_PER_FRAME))
