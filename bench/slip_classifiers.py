@@ -37,6 +37,7 @@ from sklearn.model_selection import GroupKFold
 
 from bench.paths import REPO, RESULTS_DIR
 from pipeline import slip
+from pipeline.arrays import runs
 from pipeline.sliplearn import classical, metrics
 from pipeline.sliplearn import features as feat
 from pipeline.sliplearn.dataset import LabelledPhone, iter_labelled_folder
@@ -470,10 +471,9 @@ def main(argv: list[str] | None = None) -> None:
         methods[label]["runtime_s"] = time.perf_counter() - t
         print(f"{label}: {time.perf_counter() - t:.0f} s", flush=True)
 
-    runs = []
+    run_s = []
     for p in test + train:
-        d = np.diff(np.r_[0, p.sliding.astype(np.int8), 0])
-        runs.extend(((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)) / p.fs).tolist())
+        run_s.extend((end - start) / p.fs for start, end in runs(p.sliding))
     n_act = sum(p.active.stop - p.active.start for p in test)
     res = {
         "data": str(args.data.relative_to(REPO) if args.data.is_relative_to(REPO) else args.data),
@@ -485,7 +485,7 @@ def main(argv: list[str] | None = None) -> None:
             sum(p.sliding.sum() for p in test) / sum(p.sliding.size for p in test)
         ),
         "test_sliding_share_active": float(sum(p.sliding[p.active].sum() for p in test) / n_act),
-        "median_slide_run_s": float(np.median(runs)),
+        "median_slide_run_s": float(np.median(run_s)),
         "all_sticking": methods["all sticking"],
         "windows": [feat.window_name(w) for w in windows],
         "combos": [f"{c} {r}" for c, r in combos],

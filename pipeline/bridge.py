@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline import arrays
+
 MAX_BRIDGE_S = 1.5
 """Longest run of a floor without a sticking phone that is bridged."""
 
@@ -75,13 +77,6 @@ class BridgeReport:
         }
 
 
-def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Maximal runs [start, end) where ``mask`` is True."""
-    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
-
-
 def bridge_floor(
     floor_acc_m_s2: np.ndarray,
     observed: np.ndarray,
@@ -115,7 +110,7 @@ def bridge_floor(
     max_run = round(max_bridge_s * fs)
     max_span = round(MAX_CONSTRAINT_SPAN_S * fs)
     runs, bumps = [], []
-    for start, end in runs_of(~observed):
+    for start, end in arrays.runs(~observed):
         if start == 0 or end == n:
             report.unbridged.append((start, end))  # nothing to anchor to on one side
             continue

@@ -60,6 +60,7 @@ import pywt
 from scipy import signal
 
 from pipeline import wavelets
+from pipeline.arrays import fill_gaps
 from pipeline.checks import sampling_rate_hz
 from pipeline.filters import butter_sos
 
@@ -105,11 +106,7 @@ def _check_signal(acc_m_s2: object) -> tuple[np.ndarray, np.ndarray]:
     bad = np.isnan(x)
     if bad.all():
         raise ValueError("acc_m_s2 is NaN everywhere; there is nothing to denoise.")
-    if bad.any():
-        idx = np.arange(x.size)
-        x = x.copy()
-        x[bad] = np.interp(idx[bad], idx[~bad], x[~bad])
-    return x, bad
+    return fill_gaps(x), bad
 
 
 def _check_number(value: object, name: str, *, allow_none: bool = False) -> None:

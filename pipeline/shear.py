@@ -60,6 +60,7 @@ import numpy as np
 from scipy import optimize, signal
 
 from pipeline import integrate
+from pipeline.arrays import runs
 from pipeline.filters import butter_sos
 
 FLOW_FRACTION = 0.75
@@ -242,9 +243,8 @@ def _plastic_ramps(push: np.ndarray, v: np.ndarray, fs: float, flow_fraction: fl
     loading_up = (push >= flow_fraction * top) & (v > 0)
     loading_down = (push <= flow_fraction * bottom) & (v < 0)
     flowing = loading_up | loading_down
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], flowing.astype(np.int8), [0]])))
     cols = []
-    for start, end in zip(edges[::2], edges[1::2], strict=True):
+    for start, end in runs(flowing):
         inside = np.zeros(push.size)
         inside[start:end] = v[start:end]
         cols.append(np.cumsum(inside) / fs)

@@ -129,6 +129,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from pipeline.arrays import fill_gaps
 from pipeline.checks import finite_number, sampling_rate_hz
 from pipeline.denoise import denoise_modwpt
 from pipeline.units import STANDARD_GRAVITY_M_S2
@@ -221,17 +222,6 @@ def _check_magnitude(mag_m_s2: object) -> np.ndarray:
     return mag
 
 
-def _fill_gaps(x: np.ndarray) -> np.ndarray:
-    """Linear interpolation over NaN, constant beyond the ends (x has a finite sample)."""
-    bad = np.isnan(x)
-    if not bad.any():
-        return x
-    idx = np.arange(x.size)
-    out = x.copy()
-    out[bad] = np.interp(idx[bad], idx[~bad], x[~bad])
-    return out
-
-
 # --------------------------------------------------------------------------------------------
 # Step 1-2: horizontal acceleration and its denoised magnitude
 
@@ -312,7 +302,7 @@ def denoised_magnitude(
     for k in range(h.shape[1]):
         x = h[:, k].copy()
         x[bad] = np.nan
-        y = np.asarray(denoise(_fill_gaps(x), fs=fs), dtype=float)
+        y = np.asarray(denoise(fill_gaps(x), fs=fs), dtype=float)
         if y.shape != x.shape:
             raise ValueError(f"the denoiser returned shape {y.shape} for an input of {x.shape}.")
         columns.append(y)

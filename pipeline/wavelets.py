@@ -36,6 +36,8 @@ import pywt
 from scipy import signal
 from scipy.fft import next_fast_len
 
+from pipeline.arrays import fill_gaps
+
 __all__ = [
     "DEFAULT_MIN_STEP_M_S2",
     "edge_components",
@@ -294,19 +296,6 @@ def modwpt_bands_hz(level: int, fs: float) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-def _fill_nan(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation over NaN (constant beyond the ends); returns (filled, nan mask)."""
-    bad = ~np.isfinite(x)
-    if not bad.any():
-        return x, bad
-    if bad.all():
-        raise ValueError("The series has no finite sample to work from.")
-    idx = np.arange(x.size)
-    filled = x.copy()
-    filled[bad] = np.interp(idx[bad], idx[~bad], x[~bad])
-    return filled, bad
-
-
 def reflect(x: np.ndarray) -> np.ndarray:
     """Half-sample symmetric extension, so circular filters see no jump at the wrap.
 
@@ -358,7 +347,7 @@ def edge_components(acc_m_s2: np.ndarray, *, wavelet: str = "db1", j1: int = 3) 
     x = np.asarray(acc_m_s2, dtype=float)
     if x.ndim != 1 or x.size < 2:
         raise ValueError(f"acc_m_s2 must be a 1-D array of at least 2 samples, got {x.shape}.")
-    filled, bad = _fill_nan(x)
+    filled, bad = fill_gaps(x), ~np.isfinite(x)
     n = x.size
     lag, _ = _step_response(name, j1)
     comps = np.roll(_raw_components(reflect(filled), name, j1), -lag, axis=1)[:, :n]

@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.arrays import runs
+
 NETWORK_CODE = "QT"
 """SEED network code of quaketag's exports (a temporary-style code; not FDSN-registered)."""
 
@@ -385,7 +387,7 @@ def floor_records_stream(records: FloorRecords):
     for floor in sorted(records.acc_m_s2):
         acc = np.asarray(records.acc_m_s2[floor], dtype=np.float64)
         net, sta, loc, cha = seed_id(records.building_id, floor, records.fs).split(".")
-        for start, stop in _finite_runs(acc):
+        for start, stop in runs(np.isfinite(acc)):
             header = {
                 "network": net,
                 "station": sta,
@@ -396,13 +398,6 @@ def floor_records_stream(records: FloorRecords):
             }
             stream.append(Trace(data=np.ascontiguousarray(acc[start:stop]), header=header))
     return stream
-
-
-def _finite_runs(x: np.ndarray) -> list[tuple[int, int]]:
-    """``[start, stop)`` of every run of finite values in ``x``."""
-    ok = np.concatenate(([False], np.isfinite(x), [False]))
-    edges = np.flatnonzero(np.diff(ok.astype(np.int8)))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
 def floor_records_mseed(records: FloorRecords) -> bytes:

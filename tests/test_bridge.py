@@ -7,7 +7,8 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.ndimage import binary_dilation
 
 from clients.sim import friction
-from pipeline.bridge import bridge_floor, runs_of
+from pipeline.arrays import runs
+from pipeline.bridge import bridge_floor
 
 FS_SIM, FS = 1000.0, 200.0
 
@@ -30,11 +31,6 @@ def sliding_phone():
     floor_rec = signal.sosfilt(sos, floor)[::step]
     usable = ~binary_dilation(motion.sliding[::step], iterations=3)
     return floor_rec, phone, usable
-
-
-def test_runs_of():
-    assert runs_of(np.array([0, 1, 1, 0, 1], bool)) == [(1, 3), (4, 5)]
-    assert runs_of(np.zeros(3, bool)) == []
 
 
 def test_bridge_meets_the_velocity_constraint_exactly():
@@ -64,7 +60,7 @@ def test_bridged_displacement_beats_raw_and_naive_fills(sliding_phone):
     )
     assert report.unbridged_runs == 0
     naive = bridged.copy()
-    for start, end in runs_of(~usable):
+    for start, end in runs(~usable):
         naive[start:end] = np.interp(
             np.arange(start, end), [start - 1, end], [naive[start - 1], naive[end]]
         )
@@ -103,7 +99,7 @@ def test_a_slip_spanning_several_runs_ties_their_fills_together():
             phones[a:b, p] = (dv * FS - 0.5 * (floor[a - 1] + floor[b])) / (b - a)
             usable[a:b, p] = False
     observed = usable.any(axis=1)
-    assert runs_of(~observed) == [(260, 280), (300, 350), (360, 420)]
+    assert runs(~observed) == [(260, 280), (300, 350), (360, 420)]
     filled, report = bridge_floor(np.where(observed, floor, 0.0), observed, phones, usable, FS)
     assert report.bridged_runs == 3 and report.unbridged_runs == 0
     for p, intervals in slips.items():  # every phone's velocity change is honoured

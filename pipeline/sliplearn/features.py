@@ -15,8 +15,8 @@ dominated by the strong shaking, so this is the direction the floor (and a slidi
 moved most; for a phone lying square it is x. The eigenvector's sign is fixed so that its
 x-component is >= 0 (then a phone lying square gets +x, and the result does not depend on the
 eigen-solver's sign). Missing samples (NaN) stay NaN there; for the features they are filled
-by linear interpolation (constant beyond the ends, :func:`fill_gaps`) and the classifiers'
-masks are False at them anyway.
+by linear interpolation (constant beyond the ends, :func:`pipeline.arrays.fill_gaps`) and the
+classifiers' masks are False at them anyway.
 
 Velocity (seed §4.3.4: "integrated once")
 -----------------------------------------
@@ -95,6 +95,7 @@ import numpy as np
 import pywt
 from scipy import integrate, signal
 
+from pipeline.arrays import fill_gaps
 from pipeline.checks import finite_number, sampling_rate_hz
 
 __all__ = [
@@ -108,7 +109,6 @@ __all__ = [
     "ZERO_CROSSING",
     "PhoneWindows",
     "feature_matrix",
-    "fill_gaps",
     "fixed_windows",
     "phone_windows",
     "principal_acceleration",
@@ -162,20 +162,6 @@ def window_name(window: str | float) -> str:
 
 # --------------------------------------------------------------------------------------------
 # Signal
-
-
-def fill_gaps(x: np.ndarray) -> np.ndarray:
-    """Linear interpolation over NaN, constant beyond the ends; all-NaN raises ValueError."""
-    x = np.asarray(x, dtype=float)
-    bad = np.isnan(x)
-    if not bad.any():
-        return x
-    if bad.all():
-        raise ValueError("the signal holds no finite sample; nothing to fill its gaps from.")
-    idx = np.arange(x.size)
-    out = x.copy()
-    out[bad] = np.interp(idx[bad], idx[~bad], x[~bad])
-    return out
 
 
 def principal_acceleration(horizontal_m_s2: np.ndarray) -> np.ndarray:
