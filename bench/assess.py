@@ -14,7 +14,7 @@
    cached under ``bench/.cache/assess/`` per scenario, keyed by a hash of the
    scenario's definition, the simulator's source files and the record's bytes.
 2. Every scenario is assessed by :func:`pipeline.chain.assess_folder` (quaketag)
-   and :func:`pipeline.baseline.assess_baseline` (the analyst's conventional
+   and :func:`pipeline.seedrepro.baseline.assess_baseline` (the analyst's conventional
    processing), and both are compared with ``truth/truth.json``: median
    relative |error| of story peak IDR (all estimated stories, and stories with
    at least 3 *sticking* phones on both of their floors), tag agreement, red
@@ -22,7 +22,7 @@
    factor baseline / quaketag.
 3. Timing: ``assess_folder`` on 4 stories x 5 Galaxy S7 per floor x 90 s at
    200 Hz (best of 3, nothing else running), and one banded MDTW of
-   :func:`pipeline.sync.dtw` against dtaidistance's C ``warping_path`` on the
+   :func:`pipeline.seedrepro.dtw.dtw` against dtaidistance's C ``warping_path`` on the
    same two 12,000-sample phone records with the same band.
 
 4. With ``--calibrated`` every phone is first calibrated the seed's way (§3.3.1):
@@ -72,9 +72,9 @@ from clients.sim import scenario as sim_scenario
 from clients.sim import sensor as sim_sensor
 from clients.sim.groundmotion import GroundMotion, pad_quiet, read_ground_motion, resample
 from pipeline import resample as pl_resample
-from pipeline import sync
-from pipeline.baseline import assess_baseline
 from pipeline.io import read_folder
+from pipeline.seedrepro import dtw as seed_dtw
+from pipeline.seedrepro.baseline import assess_baseline
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
@@ -539,12 +539,12 @@ def time_dtw(x: np.ndarray, y: np.ndarray, repeats: int = 3) -> dict:
 
     w = DTW_WINDOW_SAMPLES
     out = {
-        "mdtw_s": best(lambda: sync.dtw(x, y, method="mdtw", window_samples=w)),
-        "dtw_s": best(lambda: sync.dtw(x, y, method="dtw", window_samples=w)),
+        "mdtw_s": best(lambda: seed_dtw.dtw(x, y, method="mdtw", window_samples=w)),
+        "dtw_s": best(lambda: seed_dtw.dtw(x, y, method="dtw", window_samples=w)),
         # dtaidistance's band is |i - j| < window: window = w + 1 is our |i - j| <= w.
         "dtaidistance_s": best(lambda: dtai_dtw.warping_path(x, y, window=w + 1, use_c=True)),
     }
-    ours = sync.dtw(x, y, method="dtw", window_samples=w)
+    ours = seed_dtw.dtw(x, y, method="dtw", window_samples=w)
     theirs = np.asarray(
         dtai_dtw.warping_path(x, y, window=w + 1, use_c=True, inner_dist="euclidean")
     )
@@ -713,10 +713,10 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
         "the simulator's unsynchronised clocks, one scenario per building with an empty "
         "intermediate floor.",
         "",
-        "Baseline (`pipeline.baseline`): per floor, every phone on its own stamps (no clock "
-        "correction) on one 200 Hz epoch grid, each less its mean, averaged; mean removed, "
-        "acausal 4th-order Butterworth high-pass at 0.1 Hz (sosfiltfilt), cumulative-trapezoid "
-        "double integration; floors without phones give unknown stories.",
+        "Baseline (`pipeline.seedrepro.baseline`): per floor, every phone on its own stamps "
+        "(no clock correction) on one 200 Hz epoch grid, each less its mean, averaged; mean "
+        "removed, acausal 4th-order Butterworth high-pass at 0.1 Hz (sosfiltfilt), "
+        "cumulative-trapezoid double integration; floors without phones give unknown stories.",
         "",
         "Error = |estimated - true| / true story peak IDR, over the stories a method estimated "
         "(unknown stories are counted apart). *Sticking* stories: at least "
@@ -809,8 +809,10 @@ def markdown(rows, totals, timing, dtw_t, mach, args, runtime) -> str:
             "",
             "| implementation | local cost | s |",
             "|---|---|---|",
-            f'| `pipeline.sync.dtw(method="mdtw")` (numba) | MDTW | {dtw_t["mdtw_s"]:.2f} |',
-            f'| `pipeline.sync.dtw(method="dtw")` (numba) | abs diff | {dtw_t["dtw_s"]:.2f} |',
+            '| `pipeline.seedrepro.dtw.dtw(method="mdtw")` (numba) | MDTW | '
+            f"{dtw_t['mdtw_s']:.2f} |",
+            '| `pipeline.seedrepro.dtw.dtw(method="dtw")` (numba) | abs diff | '
+            f"{dtw_t['dtw_s']:.2f} |",
             f"| `dtaidistance.dtw.warping_path(use_c=True)` {mach['dtaidistance']} | squared "
             f"diff | {dtw_t['dtaidistance_s']:.3f} |",
             "",

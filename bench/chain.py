@@ -12,7 +12,7 @@ its peak RSS is its own):
    (:func:`service.store.repository.save_assessment`), as a worker does at the event's end.
 
 Best of 3 runs per building (the first also warms torch and the imports, reported apart),
-and the child's peak RSS. Then one banded MDTW of ``pipeline.sync.dtw`` against
+and the child's peak RSS. Then one banded MDTW of ``pipeline.seedrepro.dtw.dtw`` against
 dtaidistance's C ``warping_path`` on the same two 12,000-sample records of the 4-story
 building, same band (issue target: MDTW <= 2x dtaidistance).
 
@@ -147,7 +147,8 @@ def markdown(rows: list[dict], dtw: dict, mach: str) -> str:
         "and the assessment in one SQLite transaction.",
         "",
         f"Banded DTW on two 12,000-sample records of the 4-story building, band "
-        f"|i - j| <= 200, best of 3: MDTW (`pipeline.sync.dtw`, numba) {dtw['mdtw_s']:.3f} s, "
+        f"|i - j| <= 200, best of 3: MDTW (`pipeline.seedrepro.dtw.dtw`, numba) "
+        f"{dtw['mdtw_s']:.3f} s, "
         f"plain DTW {dtw['dtw_s']:.3f} s, dtaidistance C `warping_path` "
         f"{dtw['dtaidistance_s']:.3f} s: MDTW / dtaidistance = **{ratio:.1f}x** "
         "(target <= 2x).",

@@ -30,10 +30,11 @@ from bench.paths import DEFAULT_GROUND_MOTIONS, RESULTS_DIR
 from clients.sim.building import shear_building, simulate_building
 from clients.sim.groundmotion import stochastic_ground_motion
 from clients.sim.sensor import ClockErrors, TimingModel, phone_model, record_phone
-from pipeline import sync
+from pipeline.seedrepro import dtw as seed_dtw
+from pipeline.timebase import correlation
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
-METHODS = sync.DTW_METHODS
+METHODS = seed_dtw.DTW_METHODS
 
 
 def warping_vs_noise(noise_levels, n=1000, seeds=5):
@@ -46,7 +47,7 @@ def warping_vs_noise(noise_levels, n=1000, seeds=5):
             values = []
             for seed in range(seeds):
                 noisy = clean + level * np.random.default_rng(seed).standard_normal(n)
-                values.append(sync.dtw(clean, noisy, method=m).warping_amount)
+                values.append(seed_dtw.dtw(clean, noisy, method=m).warping_amount)
             out[m].append(float(np.mean(values)))
     return out
 
@@ -91,9 +92,9 @@ def phone_vs_truth(seeds, window_samples=100):
         sos = signal.butter(4, 80.0, fs=fs_sim, output="sos")
         truth = np.interp(np.arange(n) / fs, t, signal.sosfiltfilt(sos, floor_acc))
         phone = phone - np.nanmedian(phone[: int(4 * fs)])  # remove the bias
-        lag = sync.xcorr_lag(truth, phone, fs=fs, max_lag_s=1.0, band_hz=(0.2, 20.0))
-        shifted = sync.shift(phone, lag.lag_s, fs=fs)
-        shifted_true = sync.shift(true_time, lag.lag_s, fs=fs) * fs
+        lag = correlation.xcorr_lag(truth, phone, fs=fs, max_lag_s=1.0, band_hz=(0.2, 20.0))
+        shifted = correlation.shift(phone, lag.lag_s, fs=fs)
+        shifted_true = correlation.shift(true_time, lag.lag_s, fs=fs) * fs
         strong = slice(int(6 * fs), int(30 * fs))
         ok = np.isfinite(shifted)
         sel = np.zeros(n, bool)
@@ -102,8 +103,8 @@ def phone_vs_truth(seeds, window_samples=100):
         rows["xcorr only"]["rmse"].append(np.sqrt(np.mean((shifted[sel] - truth[sel]) ** 2)))
         rows["xcorr only"]["timing"].append(np.mean(np.abs(shifted_true[sel] - np.arange(n)[sel])))
         for m in METHODS:
-            path = sync.dtw(truth, shifted, method=m, window_samples=window_samples)
-            back = sync.warp_to(truth, shifted, path)
+            path = seed_dtw.dtw(truth, shifted, method=m, window_samples=window_samples)
+            back = seed_dtw.warp_to(truth, shifted, path)
             good = sel & np.isfinite(back)
             rows[m]["rmse"].append(np.sqrt(np.mean((back[good] - truth[good]) ** 2)))
             # Timing: the true instant (truth's sample index) of the phone samples matched to i.
@@ -127,7 +128,7 @@ def timing_12000(window_samples=200, repeats=3):
         best = np.inf
         for _ in range(repeats):
             t0 = time.perf_counter()
-            sync.dtw(x, y, method=m, window_samples=window_samples)
+            seed_dtw.dtw(x, y, method=m, window_samples=window_samples)
             best = min(best, time.perf_counter() - t0)
         out[m] = best
     return out

@@ -1,10 +1,10 @@
-"""The conventional baseline (pipeline.baseline) against closed forms and PEER's processing."""
+"""The conventional baseline (pipeline.seedrepro.baseline): closed forms and PEER's processing."""
 
 import numpy as np
 
 from clients.sim.groundmotion import read_ground_motion
 from pipeline import io
-from pipeline.baseline import acc_to_displacement, assess_baseline, highpass_acausal
+from pipeline.seedrepro.baseline import acc_to_displacement, assess_baseline, highpass_acausal
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 FS_HZ = 200.0

@@ -1,7 +1,7 @@
 """Step 4b: each floor's time base from an input-output modal model of the building.
 
 Not in the seed (its phones shared one shake table and one clock). Step 2
-(:func:`pipeline.sync.estimate_clock_offsets`) ties floors together through a
+(:func:`pipeline.timebase.clock_offsets.estimate_clock_offsets`) ties floors together through a
 rank-2 subspace of their low-passed motion; on the bench's 10-story green
 buildings that subspace model is biased by tens of ms in a smooth pattern over
 height (the modes it leaves out are absorbed as delays), so step 2 leans on the
@@ -34,7 +34,7 @@ as long as it explains at least ``MIN_GAIN`` more of the floors' energy.
 On the bench's green buildings (bench/assess.py, the simulator's clocks and
 the phones' anti-alias delays as the truth) the floors' time bases came within
 0.7-2.9 ms rms of the truth, where step 2 had left them 2-14 ms rms off; on
-tests/test_modal_sync.py's OpenSees frame the delays are recovered within
+tests/test_modal.py's OpenSees frame the delays are recovered within
 1.5 ms. The model holds only while the building is linear: the fit is refused when
 it explains less than ``min_explained`` of the energy (a yielding building, a
 floor bridged through long slips), and a floor is left alone when its delay's

@@ -1,4 +1,4 @@
-"""Step 4b (pipeline/modal_sync.py): floor delays from the modal model, against OpenSees.
+"""Step 4b (pipeline/timebase/modal.py): floor delays from the modal model, against OpenSees.
 
 The floor records come from an OpenSees time integration of a shear building
 (clients/sim/building.py, Newmark), not from the frequency-domain model the fit uses;
@@ -8,7 +8,7 @@ known delays are put on the floors afterwards and recovered.
 import numpy as np
 import pytest
 
-from pipeline import modal_sync
+from pipeline.timebase import modal
 
 FS = 200.0
 
@@ -37,7 +37,7 @@ def test_delays_of_a_linear_opensees_building_are_recovered():
     rng = np.random.default_rng(7)
     delays = np.concatenate([[0.0], rng.uniform(-0.04, 0.04, acc.shape[1] - 1)])
     records = _delayed(acc, delays) + rng.normal(0.0, 0.005, acc.shape)  # a few phones' noise
-    fit = modal_sync.floor_delays(records, FS, list(range(7)), 1.0 / periods[0] * 0.95)
+    fit = modal.floor_delays(records, FS, list(range(7)), 1.0 / periods[0] * 0.95)
 
     assert fit is not None
     assert fit.floors == tuple(range(7))
@@ -53,7 +53,7 @@ def test_delays_of_a_linear_opensees_building_are_recovered():
 
 def test_without_delays_none_are_found():
     acc, periods = _building_records(pga_m_s2=1.0, seed=4)
-    fit = modal_sync.floor_delays(acc, FS, list(range(7)), 1.0 / periods[0])
+    fit = modal.floor_delays(acc, FS, list(range(7)), 1.0 / periods[0])
     assert fit is not None
     assert np.all(np.abs(fit.delay_s) < 1e-3)  # the Newmark integration is not the model
 
@@ -61,7 +61,7 @@ def test_without_delays_none_are_found():
 def test_a_yielding_building_is_not_explained_by_the_linear_model():
     # ten times the shaking: the stories yield (ductility several), the modes move
     acc, periods = _building_records(pga_m_s2=10.0)
-    fit = modal_sync.floor_delays(acc, FS, list(range(7)), 1.0 / periods[0])
+    fit = modal.floor_delays(acc, FS, list(range(7)), 1.0 / periods[0])
     assert fit is None or fit.explained < 0.93  # the chain's sync.modal_min_explained
 
 
@@ -77,18 +77,18 @@ def test_a_yielding_building_is_not_explained_by_the_linear_model():
 )
 def test_bad_input_is_named(acc, floors, f1, match):
     with pytest.raises(ValueError, match=match):
-        modal_sync.floor_delays(acc, FS, floors, f1)
+        modal.floor_delays(acc, FS, floors, f1)
 
 
 def test_silent_records_give_none():
     rng = np.random.default_rng(1)
     moving = rng.normal(size=(4000, 3))
-    assert modal_sync.floor_delays(np.zeros((4000, 3)), FS, [0, 1, 2], 1.0) is None
+    assert modal.floor_delays(np.zeros((4000, 3)), FS, [0, 1, 2], 1.0) is None
     silent_ground = moving.copy()
     silent_ground[:, 0] = 0.0
-    assert modal_sync.floor_delays(silent_ground, FS, [0, 1, 2], 1.0) is None
+    assert modal.floor_delays(silent_ground, FS, [0, 1, 2], 1.0) is None
 
 
 def test_a_record_too_short_for_the_band_gives_none():
     rng = np.random.default_rng(0)
-    assert modal_sync.floor_delays(rng.normal(size=(100, 3)), FS, [0, 1, 2], 1.0) is None
+    assert modal.floor_delays(rng.normal(size=(100, 3)), FS, [0, 1, 2], 1.0) is None

@@ -36,6 +36,7 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.signal import butter, sosfiltfilt
 
 from pipeline import io, resample
+from pipeline.arrays import fill_gaps
 from pipeline.tagging import tag_for_drift
 from pipeline.times import iso_utc
 
@@ -167,16 +168,6 @@ def _on_common_grid(
     return x - np.nanmean(x), clean.notes, None
 
 
-def _fill_gaps(x: np.ndarray) -> np.ndarray:
-    """Interior NaN runs linearly interpolated; leading and trailing NaN set to 0."""
-    ok = np.isfinite(x)
-    idx = np.arange(x.size)
-    filled = np.interp(idx, idx[ok], x[ok])
-    filled[: np.argmax(ok)] = 0.0
-    filled[x.size - np.argmax(ok[::-1]) :] = 0.0
-    return filled
-
-
 def _event(acc_m_s2: np.ndarray, t0_s: float, fs: float) -> dict[str, str]:
     """5-95 % of the Arias intensity summed over the floors' accelerations (n, c)."""
     energy = np.cumsum(np.sum(acc_m_s2**2, axis=1))
@@ -247,7 +238,7 @@ def assess_baseline(
         counts = np.isfinite(stack).sum(axis=1)
         mean = np.where(counts > 0, np.nansum(stack, axis=1) / np.maximum(counts, 1), np.nan)
         # Remove the mean of the samples held, then fill: zero outside, lines across gaps.
-        mean = _fill_gaps(mean - np.nanmean(mean))
+        mean = fill_gaps(mean - np.nanmean(mean), edges="zero")
         floor_acc[f] = mean
         disp[:, f] = acc_to_displacement(mean, fs, highpass_hz=highpass_hz)
 

@@ -1,13 +1,13 @@
-"""Compiled kernels of the banded dynamic time warping in ``pipeline.sync.dtw``.
+"""Compiled kernels of the banded dynamic time warping in ``pipeline.seedrepro.dtw.dtw``.
 
 The programme is a loop over the cells of a Sakoe-Chiba band (Sakoe & Chiba
 1978) with the local costs of seed §5.2.2 (DTW, DDTW, ADTW, MDTW) computed
 cell by cell: numpy can express it only with a Python loop per row, so it is
-compiled with numba. A module of its own so that importing ``pipeline.sync``
-(as the chain does, which never warps) does not load numba and LLVM (about
+compiled with numba. A module of its own so that importing
+``pipeline.seedrepro.dtw`` does not load numba and LLVM (about
 0.1 s and 110 MiB); ``dtw`` imports it on its first call.
 
-Method codes: ``DTW, DDTW, ADTW, MDTW`` index ``pipeline.sync.DTW_METHODS``;
+Method codes: ``DTW, DDTW, ADTW, MDTW`` index ``pipeline.seedrepro.dtw.DTW_METHODS``;
 ``GIVEN``: the costs are passed in, block by block (a callable cost).
 """
 
@@ -33,7 +33,7 @@ UNCACHED: list[str] = []
 """Kernels numba could not cache on disk (no writable directory)."""
 
 
-def _compiled(fn: Callable) -> Callable:
+def compiled(fn: Callable) -> Callable:
     """``fn`` compiled by numba, its machine code cached on disk between processes.
 
     numba caches next to this file or, where that is read-only, in the user's
@@ -50,7 +50,7 @@ def _compiled(fn: Callable) -> Callable:
         return numba.njit(fn)
 
 
-@_compiled
+@compiled
 def _raw_cost(code, x, y, dx, dy, i, j):
     """(E, D) of cell (i, j), the one ``code`` does not use 0; NaN at an absent sample."""
     e = abs(x[i] - y[j]) if code != DDTW else 0.0
@@ -58,7 +58,7 @@ def _raw_cost(code, x, y, dx, dy, i, j):
     return e, d
 
 
-@_compiled
+@compiled
 def _cell_cost(code, x, y, dx, dy, mean_e, mean_d, missing, i, j):
     """Normalised local cost of cell (i, j) for a named method (see ``dtw``)."""
     e, d = _raw_cost(code, x, y, dx, dy, i, j)
@@ -76,7 +76,7 @@ def _cell_cost(code, x, y, dx, dy, mean_e, mean_d, missing, i, j):
     return c if math.isfinite(c) else missing
 
 
-@_compiled
+@compiled
 def _add(total, err, v):
     """One step of a compensated sum (Neumaier 1974): (total, err) plus v."""
     t = total + v
@@ -87,7 +87,7 @@ def _add(total, err, v):
     return t, err
 
 
-@_compiled
+@compiled
 def band_sums(code, x, y, dx, dy, lo, hi):
     """Count, sum E, sum D and sum E*D over the band's cells where both are finite.
 
@@ -106,12 +106,12 @@ def band_sums(code, x, y, dx, dy, lo, hi):
     return count, sum_e + err_e, sum_d + err_d, sum_ed + err_ed
 
 
-@_compiled
+@compiled
 def fill_band(cost, given, lo, hi, start, stop, acc, pointers):
     """Rows ``start``..``stop``-1 of D and of the back-pointers, in place.
 
     ``cost``: (code, x, y, dx, dy, mean E, mean D, cost of a cell with an absent
-    sample) of a named method (``pipeline.sync._Cost.args``),
+    sample) of a named method (``pipeline.seedrepro.dtw._Cost.args``),
     or code ``GIVEN``: the cell costs are ``given[i - start, j - lo[i]]``.
     ``acc`` (2, width) holds D of row i in ``acc[i % 2]`` (column j at j - lo[i]),
     so row i - 1 is there from the previous call. The additions and the order
@@ -144,7 +144,7 @@ def fill_band(cost, given, lo, hi, start, stop, acc, pointers):
             pointers[i, k] = step
 
 
-@_compiled
+@compiled
 def backtrack(pointers, lo, n, m):
     """Sample indices (i, j) of the path the back-pointers give, from (0, 0) to (n-1, m-1)."""
     ii = np.empty(n + m, dtype=np.intp)
@@ -165,7 +165,7 @@ def backtrack(pointers, lo, n, m):
     return ii[:k][::-1].copy(), jj[:k][::-1].copy()
 
 
-@_compiled
+@compiled
 def path_cost(cost, ii, jj):
     """Sum of a named method's local cost along a path."""
     total = 0.0
