@@ -74,12 +74,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline.io import read_recording
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 __all__ = [
@@ -88,7 +86,6 @@ __all__ = [
     "WEIGHTINGS",
     "Calibration",
     "expected_readings_m_s2",
-    "read_six_positions",
     "six_position_calibration",
 ]
 
@@ -459,39 +456,3 @@ def six_position_calibration(
         n_samples=tuple(int(v) for v in n),
         weighting=used,
     )
-
-
-def read_six_positions(paths: Mapping[str, str | Path]) -> dict[str, np.ndarray]:
-    """Read the six recordings named by ``paths`` (keys :data:`POSITIONS`), m/s^2 arrays (n, 3).
-
-    Each path is a recording's ``<stem>.csv`` (or its stem; the ``.csv`` is added), read with
-    :func:`pipeline.io.read_recording` and its ``<stem>.json`` beside it (CONTRACT §1; phyphox
-    and Sensor Kinetics exports are accepted as there). The result feeds
-    :func:`six_position_calibration`. Raises ValueError naming every missing key, unreadable
-    file, and recordings that belong to different devices.
-    """
-    if not isinstance(paths, Mapping):
-        raise ValueError(f"paths must map {POSITIONS} to files, got {type(paths)}.")
-    problems = [f"{key}: no file given" for key in POSITIONS if key not in paths]
-    unknown = sorted(str(key) for key in paths if key not in POSITIONS)
-    if unknown:
-        problems.append(f"unknown position(s) {unknown}; expected keys are {POSITIONS}")
-    out: dict[str, np.ndarray] = {}
-    devices: dict[str, list[str]] = {}
-    for key in POSITIONS:
-        if key not in paths:
-            continue
-        path = Path(paths[key])
-        csv_path = path if path.suffix.lower() == ".csv" else path.with_name(path.name + ".csv")
-        try:
-            recording = read_recording(csv_path)
-        except ValueError as exc:
-            problems.append(f"{key}: {exc}")
-            continue
-        out[key] = np.array(recording.acc_m_s2)
-        devices.setdefault(recording.device_id, []).append(key)
-    if len(devices) > 1:
-        problems.append(f"the recordings come from different devices: {devices}")
-    if problems:
-        raise ValueError("Cannot read the six positions: " + "; ".join(problems) + ".")
-    return out

@@ -46,6 +46,7 @@ with the other phones (one bad phone never stops a building).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import contract
+from pipeline.calibration import POSITIONS, Calibration
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 __all__ = [
@@ -65,6 +67,7 @@ __all__ = [
     "read_folder",
     "read_metadata",
     "read_recording",
+    "read_six_positions",
 ]
 
 SOURCE_FORMATS = ("contract", "phyphox", "sensor-kinetics")
@@ -447,8 +450,6 @@ def with_calibration(recording: PhoneRecording, doc: object, source: str) -> Pho
     """``recording`` with the calibration document ``doc`` (parsed JSON, as ``quaketag
     calibrate`` writes it) applied, seed Eq. 3-12 per axis; ``source`` names where it came
     from. ValueError naming ``source`` when ``doc`` is not a calibration document."""
-    from pipeline.calibration import Calibration  # calibration reads recordings: no cycle
-
     try:
         calibration = Calibration.from_dict(doc)
     except ValueError as exc:
@@ -536,3 +537,39 @@ def read_folder(folder: str | Path) -> FolderReading:
         failures=tuple(sorted(failures)),
         failed_metadata=failed_metadata,
     )
+
+
+def read_six_positions(paths: Mapping[str, str | Path]) -> dict[str, np.ndarray]:
+    """The six recordings named by ``paths`` (keys ``calibration.POSITIONS``), (n, 3) m/s^2.
+
+    Each path is a recording's ``<stem>.csv`` (or its stem; the ``.csv`` is added), read with
+    :func:`read_recording` and its ``<stem>.json`` beside it (CONTRACT §1; phyphox
+    and Sensor Kinetics exports are accepted as there). The result feeds
+    :func:`pipeline.calibration.six_position_calibration`. Raises ValueError naming every
+    missing key, unreadable file, and recordings that belong to different devices.
+    """
+    if not isinstance(paths, Mapping):
+        raise ValueError(f"paths must map {POSITIONS} to files, got {type(paths)}.")
+    problems = [f"{key}: no file given" for key in POSITIONS if key not in paths]
+    unknown = sorted(str(key) for key in paths if key not in POSITIONS)
+    if unknown:
+        problems.append(f"unknown position(s) {unknown}; expected keys are {POSITIONS}")
+    out: dict[str, np.ndarray] = {}
+    devices: dict[str, list[str]] = {}
+    for key in POSITIONS:
+        if key not in paths:
+            continue
+        path = Path(paths[key])
+        csv_path = path if path.suffix.lower() == ".csv" else path.with_name(path.name + ".csv")
+        try:
+            recording = read_recording(csv_path)
+        except ValueError as exc:
+            problems.append(f"{key}: {exc}")
+            continue
+        out[key] = np.array(recording.acc_m_s2)
+        devices.setdefault(recording.device_id, []).append(key)
+    if len(devices) > 1:
+        problems.append(f"the recordings come from different devices: {devices}")
+    if problems:
+        raise ValueError("Cannot read the six positions: " + "; ".join(problems) + ".")
+    return out

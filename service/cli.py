@@ -156,7 +156,8 @@ def cmd_train_slip(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pipeline.calibration import POSITIONS, read_six_positions, six_position_calibration
+    from pipeline.calibration import POSITIONS, six_position_calibration
+    from pipeline.io import read_six_positions
 
     recordings = read_six_positions(dict(zip(POSITIONS, args.recordings, strict=True)))
     calibration = six_position_calibration(recordings)

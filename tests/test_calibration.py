@@ -20,9 +20,9 @@ from pipeline.calibration import (
     WEIGHTINGS,
     Calibration,
     expected_readings_m_s2,
-    read_six_positions,
     six_position_calibration,
 )
+from pipeline.io import read_six_positions
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 G = STANDARD_GRAVITY_M_S2
