@@ -27,7 +27,7 @@ from typing import Any
 from pipeline import bridge, consensus, fusion, shear
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS
 
-CONFIG_VERSION = 9
+CONFIG_VERSION = 10
 """Version of :data:`STEPS`' parameters and of the chain they drive."""
 
 OLDEST_REPLAYABLE_VERSION = 7
@@ -123,10 +123,16 @@ class SlipSettings:
                "fusion_dilation_s", "a number >= 0", self.fusion_dilation_s)  # fmt: skip
 
 
+SYNC_METHODS = ("subspace", "mdtw")
+
+
 @dataclass(frozen=True)
 class SyncSettings:
     """Step 2 (clock offsets, :mod:`pipeline.timebase`) and step 4b (modal retiming)."""
 
+    method: str = "subspace"
+    """"subspace" (:func:`pipeline.timebase.clock_offsets.estimate_clock_offsets`) or "mdtw",
+    the seed's step 2 (:func:`pipeline.seedrepro.mdtw_offsets.mdtw_clock_offsets`)."""
     max_offset_s: float = 2.0
     floor_band_top_hz: float = 1.5
     ntp_sd_s: float = 0.02
@@ -136,6 +142,7 @@ class SyncSettings:
     modal_max_sd_s: float = 0.01
 
     def check(self) -> None:
+        _check(self.method in SYNC_METHODS, "sync", "method", f"one of {SYNC_METHODS}", self.method)
         for key in ("max_offset_s", "floor_band_top_hz", "ntp_sd_s"):
             _positive("sync", key, getattr(self, key))
         _flag("sync", "modal", self.modal)
@@ -358,7 +365,12 @@ def _to_v9(doc: dict) -> None:
     doc.setdefault("sync", {}).setdefault("modal", False)
 
 
-MIGRATIONS: dict[int, Callable[[dict], None]] = {8: _to_v8, 9: _to_v9}
+def _to_v10(doc: dict) -> None:
+    # v10 made the step 2 method a choice; the only one before was the subspace fit
+    doc.setdefault("sync", {}).setdefault("method", "subspace")
+
+
+MIGRATIONS: dict[int, Callable[[dict], None]] = {8: _to_v8, 9: _to_v9, 10: _to_v10}
 """Target version -> the change that lifts a config of the version before it."""
 
 

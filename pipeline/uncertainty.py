@@ -77,11 +77,11 @@ def bootstrap_band(
             pick = rng.choice(members, size=members.size, replace=True)
             shift_samples = rng.standard_normal(pick.size) * sd[pick] * fs
             a = np.column_stack(
-                [arrays.shift(acc[:, i], s) for i, s in zip(pick, shift_samples, strict=True)]
+                [arrays.delay(acc[:, i], s) for i, s in zip(pick, shift_samples, strict=True)]
             )
             u = np.column_stack(
                 [
-                    arrays.shift_nearest(usable[:, i], s)
+                    arrays.delay_mask(usable[:, i], s)
                     for i, s in zip(pick, shift_samples, strict=True)
                 ]
             )

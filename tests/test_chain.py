@@ -205,6 +205,15 @@ def test_placard_is_never_less_severe_than_the_truth(tmp_path, pga, seed):
     assert result["tag"] == "unknown" or order.index(result["tag"]) >= order.index(truth["tag"])
 
 
+def test_the_seeds_mdtw_sync_runs_the_chain_end_to_end(full_folder, full):
+    folder, _ = full_folder
+    seed_way = assess_folder(folder, {"sync": {"method": "mdtw"}})
+    assert seed_way["provenance"]["config"]["sync"]["method"] == "mdtw"
+    default, _ = full
+    for ours, theirs in zip(default["stories"], seed_way["stories"], strict=True):
+        assert theirs["peak_idr"] == pytest.approx(ours["peak_idr"], rel=0.1)
+
+
 def test_config_overrides_are_checked():
     assert chain_config({"fuse": {"process_noise_m2_s4": 0.1}}).fuse.process_noise_m2_s4 == 0.1
     with pytest.raises(ValueError, match="unknown chain step"):

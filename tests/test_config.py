@@ -34,11 +34,12 @@ def test_a_bad_value_is_refused_naming_its_step(overrides, match):
 
 def test_an_older_config_is_migrated_to_what_reproduces_its_chain():
     old = chain_config().as_dict()
-    old["version"] = CONFIG_VERSION - 1
-    del old["sync"]["modal"]  # v9 added step 4b
-    del old["sync"]["modal_min_explained"]
+    old["version"] = 8
+    for key in ("method", "modal", "modal_min_explained"):  # v9 added step 4b, v10 the method
+        del old["sync"][key]
     cfg = chain_config(old)
     assert cfg.sync.modal is False  # the retiming v8 did not have
+    assert cfg.sync.method == "subspace"  # its only step 2
     assert cfg.sync.modal_min_explained == chain_config().sync.modal_min_explained
     v7 = {"version": 7, "drift": {"band_replicates": 20}}
     assert chain_config(v7).drift.restore_error_quantiles == (0.0, 0.0)  # no 5b error in v7

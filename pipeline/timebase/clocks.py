@@ -9,9 +9,9 @@ import numpy as np
 from scipy import stats
 from scipy.ndimage import binary_dilation
 
-from pipeline import sync
 from pipeline.config import ChainConfig
 from pipeline.preprocess import PreparedPhone
+from pipeline.timebase import clock_offsets
 from pipeline.timebase.grid import PhoneClock
 
 REANCHOR_MIN_LIKELIHOOD_RATIO = 20.0
@@ -26,8 +26,10 @@ def synchronise(
     fs: float,
     cfg: ChainConfig,
 ) -> list[PhoneClock]:
-    """Each phone's clock against the building time base (:func:`sync.estimate_clock_offsets`
-    on the denoised x, sliding samples and their 50 ms surroundings weighted out).
+    """Each phone's clock against the building time base, from the denoised x with sliding
+    samples and their 50 ms surroundings weighted out: ``sync.method`` "subspace"
+    (:func:`pipeline.timebase.clock_offsets.estimate_clock_offsets`) or "mdtw" (seed
+    §5.2.2, :func:`pipeline.seedrepro.mdtw_offsets.mdtw_clock_offsets`).
 
     When the offsets cannot be estimated, every phone keeps its own clock, untrusted, with
     the NTP sd ``sync.ntp_sd_s`` and a note saying why.
@@ -41,8 +43,11 @@ def synchronise(
         starts.append(p.own.t0_s)
     settings = cfg.sync
     top = settings.floor_band_top_hz
+    estimate = clock_offsets.estimate_clock_offsets
+    if settings.method == "mdtw":  # the seed's step 2, kept off the default path
+        from pipeline.seedrepro.mdtw_offsets import mdtw_clock_offsets as estimate
     try:
-        offsets = sync.estimate_clock_offsets(
+        offsets = estimate(
             records,
             floors,
             fs,
@@ -72,8 +77,8 @@ def reanchor_floors(
     yielding building can break. With the floor's relative offsets fixed, a
     shift s of its whole time base is judged by its phones' own clocks alone:
     L(s) = prod_p [(1 - q) N(o_p - s; 0, sd) + q U], each clock NTP-synced (sd
-    ``sync.ntp_sd_s``) or, with probability q = ``sync.CLOCK_OUTLIER_PROB``, off
-    anywhere in +/- ``sync.CLOCK_OUTLIER_MAX_S`` (the sync's own prior),
+    ``sync.ntp_sd_s``) or, with probability q = ``clock_offsets.CLOCK_OUTLIER_PROB``, off
+    anywhere in +/- ``clock_offsets.CLOCK_OUTLIER_MAX_S`` (the sync's own prior),
     maximised over a grid of shifts. If the best shift is beyond 3 sd, at least
     two phones agree with it within 3 sd, and it is
     ``REANCHOR_MIN_LIKELIHOOD_RATIO`` times likelier than the time base the sync
@@ -86,7 +91,7 @@ def reanchor_floors(
     while the sync anchored it on a lone clock.
     """
     ntp_sd = cfg.sync.ntp_sd_s
-    q, half = sync.CLOCK_OUTLIER_PROB, sync.CLOCK_OUTLIER_MAX_S
+    q, half = clock_offsets.CLOCK_OUTLIER_PROB, clock_offsets.CLOCK_OUTLIER_MAX_S
     out = list(clocks)
     for f in sorted(set(floors)):
         on = [i for i, fl in enumerate(floors) if fl == f]

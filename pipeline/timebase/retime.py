@@ -1,5 +1,5 @@
 """Step 4b: each floor's time base moved onto the ground floor's through an input-output
-modal model of the building (:mod:`pipeline.modal_sync`)."""
+modal model of the building (:mod:`pipeline.timebase.modal`)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline import integrate, modal_sync
+from pipeline import integrate
 from pipeline.config import ChainConfig
 from pipeline.floors import Columns, FloorRecords
+from pipeline.timebase import modal
 
 MODAL_PAD_S = 5.0
 """Seconds of record either side of the shaking window that step 4b's spectra include."""
@@ -38,7 +39,7 @@ def modal_retime(
 ) -> Retiming:
     """Each floor's delay against the ground floor from the modal model, where it holds.
 
-    :func:`pipeline.modal_sync.floor_delays` fits the floors observed through at least
+    :func:`pipeline.modal.floor_delays` fits the floors observed through at least
     ``sync.modal_min_observed_fraction`` of the shaking (a floor bridged through long slips
     is partly the bridge's guess) against the ground floor. Where the model explains at
     least ``sync.modal_min_explained`` of their energy (a linear building), every floor
@@ -71,7 +72,7 @@ def modal_retime(
     segment = np.nan_to_num(floor_acc[seg][:, good])
     try:
         f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, good[-1]], fs)
-        fit = modal_sync.floor_delays(
+        fit = modal.floor_delays(
             segment,
             fs,
             good,
