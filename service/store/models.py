@@ -12,7 +12,9 @@ when the two disagree):
 ``chunks``          every accepted chunk, keyed by ``(device_id, seq)``, the payload
                     in the wire's stored layout (:func:`service.wire.decode_payload`);
 ``events``          detected events of a building (start, end, status);
-``assessments``     CONTRACT §3 results of an event, with the chain's provenance.
+``assessments``     CONTRACT §3 results of an event, with the chain's provenance;
+``floor_records``   the fused floor records of an assessment, compressed, one row each
+                    (:mod:`service.store.records`);
 ``building_leases`` which worker owns a building (``quaketag worker``), until when.
 
 Times are timezone-aware UTC (:class:`UTCDateTime`); sample stamps are int64
@@ -234,6 +236,22 @@ class Assessment(Base):
         Index("ix_assessments_building_created", "building_id", "created_at"),
         CheckConstraint("tag IN (" + ", ".join(f"'{t}'" for t in TAGS) + ")", name="tag"),
     )
+
+
+class FloorRecordsRow(Base):
+    """The chain's fused floor records of one assessment (``keep_records``), written with it.
+
+    ``payload`` is ``encoding``'s bytes (:mod:`service.store.records`); one row per
+    assessment, gone with it.
+    """
+
+    __tablename__ = "floor_records"
+
+    assessment_id: Mapped[int] = mapped_column(
+        ForeignKey("assessments.id", ondelete="CASCADE"), primary_key=True
+    )
+    encoding: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class BuildingLease(Base):

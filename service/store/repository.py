@@ -36,6 +36,7 @@ from pipeline import contract
 from pipeline.tagging import TAGS
 from pipeline.times import iso_utc
 from service.errors import Conflict, Forbidden, InvalidInput, NotFound, ServiceUnavailable
+from service.store import records
 from service.store.models import (
     EVENT_STATUSES,
     Assessment,
@@ -755,7 +756,9 @@ def save_assessment(
     """Store one assessment (CONTRACT §3, plus ``provenance``) and its event in ONE transaction.
 
     ``result`` is what :func:`pipeline.chain.assess` returns; its
-    ``provenance`` (effective config included) goes to its own column. With
+    ``provenance`` (effective config included) goes to its own column, its
+    ``records`` (``keep_records``), when present, to ``floor_records``
+    (:func:`service.store.records.add_floor_records`), in the same transaction. With
     ``event_id`` the assessment joins that event (a re-assessment after late
     data, or the detector's event), which becomes ``assessed``; without it
     a new event is made from ``result["event"]``. Non-finite floats are
@@ -796,7 +799,7 @@ def save_assessment(
                 )
             event.status = "assessed"
             event.updated_at = now
-        doc = {k: v for k, v in result.items() if k != "provenance"}
+        doc = {k: v for k, v in result.items() if k not in ("provenance", "records")}
         if not doc.get("event") and event.start_time and event.end_time:
             # the chain found no shaking in the data (an "unknown" result without its own
             # window): the stored document carries the detector's event, as CONTRACT §3 asks
@@ -814,6 +817,9 @@ def save_assessment(
             provenance=_json_safe(result.get("provenance") or {}),
         )
         session.add(assessment)
+        if result.get("records") is not None:
+            session.flush()
+            records.add_floor_records(session, assessment.id, result["records"])
         session.commit()
     except BaseException:
         session.rollback()

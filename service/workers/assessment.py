@@ -17,11 +17,14 @@ floor less than ``probation_s`` before the window opens (RELIABILITY_TESTS E4).
 with those devices unable to change the tag
 (:func:`pipeline.probation.assess_with_probation`; a few seconds per building,
 twice when some device is on probation, off the event loop and the worker
-thread).
+thread), keeping the posted run's fused floor records (``result["records"]``),
+which :func:`service.store.repository.save_assessment` stores with the assessment
+for the exports.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -120,11 +123,15 @@ def devices_on_probation(
 def run_chain(
     reading: io.FolderReading, config: dict[str, Any], on_probation: Mapping[str, str]
 ) -> dict[str, Any]:
-    """:func:`pipeline.probation.assess_with_probation` (imported here, so a spawned worker
+    """:func:`pipeline.probation.assess_with_probation` with ``keep_records``: the result
+    holds the records of the run whose tag is posted (imported here, so a spawned worker
     imports the chain once)."""
+    from pipeline.chain import assess
     from pipeline.probation import assess_with_probation
 
-    return assess_with_probation(reading, config, on_probation)
+    return assess_with_probation(
+        reading, config, on_probation, assess=functools.partial(assess, keep_records=True)
+    )
 
 
 POOL_TORCH_THREADS = 1

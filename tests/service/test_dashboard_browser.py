@@ -23,9 +23,8 @@ from clients.sim import scenario
 from clients.sim.groundmotion import stochastic_ground_motion
 from pipeline.chain import assess
 from pipeline.io import read_folder
-from service import exports, migrations
+from service import migrations
 from service.api.app import create_app
-from service.api.routes.exports import get_floor_records_source
 from service.settings import Settings
 from service.store import repository
 from service.store.db import make_engine, make_sessionmaker, session_scope
@@ -98,20 +97,6 @@ def chain_result(tmp_path_factory) -> dict:
     return assess(read_folder(folder), keep_records=True)
 
 
-def c3_records(result: dict) -> exports.FloorRecords:
-    """What the service's records source computes for c3 (here from the same chain run)."""
-    r = result["records"]
-    return exports.FloorRecords(
-        building_id="c3",
-        starttime_s=r["starttime_s"],
-        fs=r["fs_hz"],
-        acc_m_s2=r["floor_acc_m_s2"],
-        disp_starttime_s=r["disp_starttime_s"],
-        disp_m=r["floor_disp_m"],
-        disp_source=r["floor_source"],
-    )
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory, chain_result):
     folder = tmp_path_factory.mktemp("api")
@@ -120,16 +105,11 @@ def served(tmp_path_factory, chain_result):
     with session_scope(make_sessionmaker(engine)) as session:
         for doc in (C3, ANNEX, DEPOT, SHED):
             repository.register_building(session, doc)
-        doc = {k: v for k, v in chain_result.items() if k != "records"}
-        repository.save_assessment(session, "c3", doc)
+        repository.save_assessment(session, "c3", chain_result)  # its floor records too
         repository.save_assessment(session, "annex", RED_RESULT)
         event = repository.open_event(session, "shed", datetime(2027, 1, 1, tzinfo=UTC))
         repository.save_assessment(session, "shed", UNKNOWN_RESULT, event_id=event.id)
     app = create_app(Settings(data_dir=folder, database_url=str(engine.url)), engine=engine)
-    records = c3_records(chain_result)
-    app.dependency_overrides[get_floor_records_source] = lambda: (
-        lambda _session, a: records if a.building_id == "c3" else None
-    )
     server = LiveServer(app)
     yield server
     server.stop()

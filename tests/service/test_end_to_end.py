@@ -153,7 +153,7 @@ def test_replay_over_http_on_sqlite(sim_folder, direct, tmp_path):
     )
     check_contract_shape(served, 4)
     check_same_answer(served, direct)
-    # the fused floor records, recomputed from the stored chunks, as miniSEED
+    # the fused floor records the worker stored with the assessment, as miniSEED
     r = exported["mseed"]
     assert r.status_code == 200, r.text[:300]
     stream = obspy.read(io.BytesIO(r.content))

@@ -11,7 +11,6 @@ import pytest
 
 from service import exports
 from service.api.app import create_app
-from service.api.routes.exports import get_floor_records_source
 from service.cli import main
 from service.store import repository
 from tests.service.helpers import BUILDING, admin
@@ -45,6 +44,27 @@ def assessed(client, sessions):
         repository.save_assessment(session, "b17", result("b17", "yellow", 0.012))
         repository.save_assessment(session, "b18", result("b18", "red", 0.03))
     return client
+
+
+def chain_records(records: exports.FloorRecords) -> dict:
+    """``records`` in the shape of the chain's ``result["records"]`` (``keep_records``)."""
+    return {
+        "starttime_s": records.starttime_s,
+        "fs_hz": records.fs,
+        "floor_acc_m_s2": dict(records.acc_m_s2),
+        "disp_starttime_s": records.disp_starttime_s,
+        "floor_disp_m": dict(records.disp_m),
+        "floor_source": dict(records.disp_source),
+    }
+
+
+def assessed_with(sessions, records: exports.FloorRecords) -> None:
+    """A newer assessment of ``records.building_id`` whose worker stored ``records``."""
+    doc = result(records.building_id, "yellow", 0.012, start="2026-03-01T00:00:00.000Z")
+    with sessions() as session:
+        repository.save_assessment(
+            session, records.building_id, {**doc, "records": chain_records(records)}
+        )
 
 
 def some_records(fs: float = 200.0) -> exports.FloorRecords:
@@ -107,8 +127,8 @@ def test_floor_record_exports_are_404_json_without_records(assessed):
     assert r.status_code == 404 and r.json()["code"] == "no_assessment"
 
 
-def test_floor_record_exports_with_records(assessed, app):
-    app.dependency_overrides[get_floor_records_source] = lambda: lambda _s, _a: some_records()
+def test_floor_record_exports_with_records(assessed, sessions):
+    assessed_with(sessions, some_records())
     r = assessed.get("/v1/buildings/b17/export.mseed")
     assert r.status_code == 200 and r.headers["content-type"] == exports.MSEED_MEDIA_TYPE
     stream = obspy.read(io.BytesIO(r.content))
@@ -118,9 +138,7 @@ def test_floor_record_exports_with_records(assessed, app):
     inventory = obspy.read_inventory(io.BytesIO(r.content))
     assert sorted(ch.location_code for ch in inventory[0][0]) == ["00", "01", "04"]
     # b18 has records too here, but no location for its station
-    app.dependency_overrides[get_floor_records_source] = lambda: (
-        lambda _s, _a: exports.FloorRecords("b18", 1_767_225_630.0, 200.0, {0: np.zeros(10)})
-    )
+    assessed_with(sessions, exports.FloorRecords("b18", 1_767_225_630.0, 200.0, {0: np.zeros(10)}))
     r = assessed.get("/v1/buildings/b18/export.stationxml")
     assert r.status_code == 404 and r.json()["code"] == "no_location"
     assert assessed.get("/v1/buildings/b18/export.mseed").status_code == 200
@@ -193,7 +211,7 @@ def test_cli_geojson_from_result_files(tmp_path):
     assert feature["properties"]["tag"] == "green"
 
 
-def test_floor_histories_are_decimated_to_a_plot_and_keep_unknowns_null(assessed, app):
+def test_floor_histories_are_decimated_to_a_plot_and_keep_unknowns_null(assessed, sessions):
     n = 4500  # > 2 x MAX_HISTORY_POINTS: a step of 3
     disp = {0: np.zeros(n), 1: np.linspace(0.0, 0.05, n), 2: np.full(n, np.nan)}
     records = exports.FloorRecords(
@@ -205,7 +223,7 @@ def test_floor_histories_are_decimated_to_a_plot_and_keep_unknowns_null(assessed
         disp_m=disp,
         disp_source={0: "measured", 1: "interpolated", 2: "unknown"},
     )
-    app.dependency_overrides[get_floor_records_source] = lambda: lambda _s, _a: records
+    assessed_with(sessions, records)
     r = assessed.get("/v1/buildings/b17/assessment/floors")
     assert r.status_code == 200, r.text
     doc = r.json()
@@ -216,6 +234,6 @@ def test_floor_histories_are_decimated_to_a_plot_and_keep_unknowns_null(assessed
     assert len(doc["floors"][1]["displacement_m"]) == 1500
     assert doc["floors"][1]["displacement_m"][-1] == pytest.approx(disp[1][::3][-1], abs=1e-6)
     assert all(v is None for v in doc["floors"][2]["displacement_m"])
-    app.dependency_overrides[get_floor_records_source] = lambda: lambda _s, _a: some_records()
+    assessed_with(sessions, some_records())
     r = assessed.get("/v1/buildings/b17/assessment/floors")  # records without histories
     assert r.status_code == 404 and r.json()["code"] == "no_floor_records"

@@ -1,21 +1,21 @@
 """Exports: GeoJSON of the assessments, QuakeML of the events, miniSEED and StationXML of a
-building's fused floor records (:mod:`service.exports` does the formats)."""
+building's fused floor records (:mod:`service.exports` does the formats).
+
+The floor records are the ones the worker stored with the latest assessment
+(:mod:`service.store.records`): the records of the run whose tag was posted, read, never
+recomputed here."""
 
 from __future__ import annotations
 
-import logging
-from collections import OrderedDict
-from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.times import iso_utc
-from pipeline.units import NS_PER_S
 from service import exports
 from service.api.deps import SessionDep
 from service.api.routes.buildings import (
@@ -28,77 +28,11 @@ from service.api.routes.buildings import (
 )
 from service.api.schemas import Tag
 from service.errors import InvalidInput, NotFound
+from service.store import records as stored_records
 from service.store import repository
-from service.store.models import Assessment, Building, Event
+from service.store.models import Assessment, Building
 
 router = APIRouter(tags=["exports"])
-logger = logging.getLogger(__name__)
-
-FloorRecordsSource = Callable[[Session, Assessment], exports.FloorRecords | None]
-"""Where the fused floor records of an assessment come from; ``None`` when there are none."""
-
-
-RECORD_MARGINS_S = (40.0, 20.0)
-"""Data read before the event's start and after its end, s: the workers' assessment window
-(:class:`service.workers.building.WorkerConfig` ``pre_event_s``, ``post_event_s``)."""
-
-_RECORDS_CACHE: OrderedDict[tuple[str, int], exports.FloorRecords | None] = OrderedDict()
-_RECORDS_CACHE_SIZE = 8
-
-
-def recomputed_floor_records(
-    session: Session, assessment: Assessment
-) -> exports.FloorRecords | None:
-    """The assessment's fused floor records, recomputed from the stored chunks.
-
-    The store keeps every chunk but not the chain's fused floor records (seed Eq. 5-2..5-6),
-    so they are recomputed: the same window the workers read, the chain with the config
-    recorded in the assessment's provenance, ``keep_records=True``. A few seconds per
-    building; the last few results are cached by database and assessment id.
-    """
-    key = (str(session.get_bind().url), assessment.id)
-    if key in _RECORDS_CACHE:
-        _RECORDS_CACHE.move_to_end(key)
-        return _RECORDS_CACHE[key]
-    from pipeline.chain import assess
-    from service.workers.assessment import load_reading
-
-    event = session.get(Event, assessment.event_id)
-    records = None
-    if event is not None and event.end_time is not None:
-        before, after = RECORD_MARGINS_S
-        start_ns = round((event.start_time.timestamp() - before) * NS_PER_S)
-        end_ns = round((event.end_time.timestamp() + after) * NS_PER_S)
-        reading = load_reading(session, assessment.building_id, start_ns, end_ns)
-        recorded = dict((assessment.provenance or {}).get("config") or {})
-        recorded.pop("version", None)  # the effective config as overrides of today's chain
-        out = None
-        if reading.recordings:
-            try:
-                out = assess(reading, recorded, keep_records=True).get("records")
-            except ValueError as exc:  # e.g. a config of an older chain: no records, say why
-                logger.warning("floor records of assessment %s: %s", assessment.id, exc)
-            if out is not None:
-                records = exports.FloorRecords(
-                    building_id=assessment.building_id,
-                    starttime_s=out["starttime_s"],
-                    fs=out["fs_hz"],
-                    acc_m_s2=out["floor_acc_m_s2"],
-                    disp_starttime_s=out["disp_starttime_s"],
-                    disp_m=out["floor_disp_m"],
-                    disp_source=out["floor_source"],
-                )
-    _RECORDS_CACHE[key] = records
-    while len(_RECORDS_CACHE) > _RECORDS_CACHE_SIZE:
-        _RECORDS_CACHE.popitem(last=False)
-    return records
-
-
-def get_floor_records_source() -> FloorRecordsSource:
-    return recomputed_floor_records
-
-
-FloorRecordsDep = Annotated[FloorRecordsSource, Depends(get_floor_records_source)]
 
 
 def _xml(body: bytes, media_type: str, filename: str) -> Response:
@@ -186,20 +120,19 @@ def events_quakeml(
     return _xml(body, exports.QUAKEML_MEDIA_TYPE, "events.quakeml")
 
 
-def _records(
-    session: Session, building_id: str, source: FloorRecordsSource
-) -> tuple[Building, exports.FloorRecords]:
+def _records(session: Session, building_id: str) -> tuple[Building, exports.FloorRecords]:
     building = repository.get_building(session, building_id)
     if building is None:
         raise NotFound(f"building {building_id!r} is not registered", code="unknown_building")
     assessment = repository.latest_assessment(session, building_id)
     if assessment is None:
         raise NotFound(f"building {building_id!r} has no assessment yet", code="no_assessment")
-    records = source(session, assessment)
+    records = stored_records.floor_records(session, assessment.id, building_id)
     if records is None or not records.has_samples:
         raise NotFound(
-            f"the latest assessment of building {building_id!r} has no fused floor records "
-            "(no stored data in its window)",
+            f"the latest assessment ({assessment.id}) of building {building_id!r} has no fused "
+            "floor records stored: the chain fused no floor (no usable phones or no shaking), "
+            "or the assessment was written before the service stored records",
             code="no_floor_records",
         )
     return building, records
@@ -216,12 +149,12 @@ MAX_HISTORY_POINTS = 2000
     summary="Floor displacement histories of the latest assessment (for plots)",
     description="Each floor's displacement over the shaking window as the chain's step 6 "
     "computed it (m; `source` measured, interpolated over height, or unknown: all null), "
-    f"decimated by a whole step to at most {MAX_HISTORY_POINTS} points. Recomputed from the "
-    "stored chunks on first request (a few seconds), then cached.",
+    f"decimated by a whole step to at most {MAX_HISTORY_POINTS} points, from the records the "
+    "worker stored with the assessment.",
     responses=_RECORD_ERRORS,
 )
-def floor_histories(building_id: BuildingId, session: SessionDep, source: FloorRecordsDep) -> dict:
-    _, records = _records(session, building_id, source)
+def floor_histories(building_id: BuildingId, session: SessionDep) -> dict:
+    _, records = _records(session, building_id)
     if records.disp_starttime_s is None or not records.disp_m:
         raise NotFound(
             f"the latest assessment of building {building_id!r} has no displacement histories",
@@ -257,10 +190,8 @@ def floor_histories(building_id: BuildingId, session: SessionDep, source: FloorR
     response_class=Response,
     responses={200: {"content": {exports.MSEED_MEDIA_TYPE: {}}}, **_RECORD_ERRORS},
 )
-def floor_records_mseed(
-    building_id: BuildingId, session: SessionDep, source: FloorRecordsDep
-) -> Response:
-    _, records = _records(session, building_id, source)
+def floor_records_mseed(building_id: BuildingId, session: SessionDep) -> Response:
+    _, records = _records(session, building_id)
     try:
         body = exports.floor_records_mseed(records)
     except ValueError as exc:
@@ -276,10 +207,8 @@ def floor_records_mseed(
     response_class=Response,
     responses={200: {"content": {exports.STATIONXML_MEDIA_TYPE: {}}}, **_RECORD_ERRORS},
 )
-def floor_records_stationxml(
-    building_id: BuildingId, session: SessionDep, source: FloorRecordsDep
-) -> Response:
-    building, records = _records(session, building_id, source)
+def floor_records_stationxml(building_id: BuildingId, session: SessionDep) -> Response:
+    building, records = _records(session, building_id)
     if exports.building_location(building.doc) is None:
         raise NotFound(
             f"building {building_id!r} has no location; StationXML needs one",

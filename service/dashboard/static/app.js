@@ -121,8 +121,7 @@
     }
   }
 
-  // Floor displacement histories: recomputed by the service on first request, so slow once;
-  // a failure only hides the plot.
+  // Floor displacement histories, stored with the assessment; a failure only hides the plot.
   async function historyOf(enc) {
     try {
       return await getJSON(`v1/buildings/${enc}/assessment/floors`);
