@@ -13,7 +13,8 @@ duration                                    order or speed they arrive in (a ``-
                                             time; phone clocks differ by ~1 s only)
 event end: ``quiet_end_s``     data         every live device has sent stamps
 of quiet                                    ``quiet_end_s`` past the last trigger's end
-assessment window              data         ``[start - pre_event_s, end + post_event_s]``
+assessment window              data         ``WorkerConfig.event_window``: ``[start -
+                                            pre_event_s, end + post_event_s]``
 assess when the window is in   data         every live device has stamps past its end ...
 ... or the building is idle    wall         ... or no data came for ``idle_timeout_s``:
                                             phones that stop sending still get an end
@@ -72,11 +73,9 @@ class WorkerConfig:
     buffer_s: float = 600.0
     probation_s: float = 86_400.0
     pre_event_s: float = 40.0
-    """Data before the first trigger handed to the chain: it measures each phone's noise from
-    the first seconds of the record (its ``pre_event`` 0.5-9.5 s), so the window must open
-    with stillness; 40 s leaves room for a trigger that comes late after the onset."""
-    post_event_s: float = 20.0
-    """Data after the last trigger ends handed to the chain (CONTRACT §1 asks >= 10 s quiet)."""
+    """Data before the first trigger handed to the chain (:meth:`event_window`)."""
+    post_event_s: float = 40.0
+    """Data after the last trigger ends handed to the chain (:meth:`event_window`)."""
     idle_timeout_s: float = 5.0
     """Wall seconds without data after which a device is not live and a building is idle."""
     reorder_s: float = 5.0
@@ -111,6 +110,25 @@ class WorkerConfig:
 
     def ns(self, seconds: float) -> int:
         return round(seconds * NS_PER_S)
+
+    def event_window(self, start_ns: int, end_ns: int) -> tuple[int, int]:
+        """The one rule for the data the chain sees for an event: every stored sample
+        stamped in ``[start - pre_event_s, end + post_event_s]``, ns, where ``start`` is
+        the first trigger and ``end`` the last trigger's end (data time).
+
+        The chain's numbers depend on the whole record it is handed, not only on the
+        shaking: it measures each phone's noise from the record's first seconds
+        (``pre_event``, 0.5-9.5 s) and cutting even 1 s of quiet off a record's end moves
+        a story drift by up to 4 % and a band edge by up to 13 %. So the window must hold
+        all of a contract recording of the event (CONTRACT §1: >= 10 s of stillness before
+        the shaking and of quiet after it; ``quaketag simulate`` writes 30 s and 20 s),
+        for the service and ``quaketag assess`` on the same folder to agree. The trigger
+        lags the onset by a few seconds; the detrigger (STA/LTA under
+        ``detrigger_ratio``, the LTA still holding the strong motion) comes up to ~4 s
+        before the shaking's end in the simulated buildings. 40 s on each side covers
+        both with room; the price is a tag 40 s of data after the last trigger's end.
+        """
+        return start_ns - self.ns(self.pre_event_s), end_ns + self.ns(self.post_event_s)
 
 
 @dataclass
@@ -212,7 +230,7 @@ class BuildingWorker:
                     event_id=stored.event_id,
                     status="closed",
                     close_reason="resumed from the store",
-                    window=(stored.start_ns - c.ns(c.pre_event_s), end_ns + c.ns(c.post_event_s)),
+                    window=c.event_window(stored.start_ns, end_ns),
                 )
             )
             log.info(
@@ -394,10 +412,7 @@ class BuildingWorker:
             return
         ev.status = "closed"
         ev.close_reason = reason
-        ev.window = (
-            ev.start_ns - c.ns(c.pre_event_s),
-            ev.activity_end_ns + c.ns(c.post_event_s),
-        )
+        ev.window = c.event_window(ev.start_ns, ev.activity_end_ns)
         # every trigger that started by the activity's end is this event's (the loop above
         # pulled in all that started within quiet_end_s of it); later ones may start the next
         self.consumed_until_ns = max(self.consumed_until_ns, ev.activity_end_ns)

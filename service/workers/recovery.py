@@ -12,14 +12,14 @@ awaiting their assessment) is rebuilt, when ``quaketag serve`` starts or a
    ``closed``: detected, not yet assessed, not failed) and the end of its
    latest finished one; :meth:`~service.workers.building.BuildingWorker.resume`
    follows the ``open`` event again and puts the ``closed`` ones back in the
-   queue of assessments (the window is the stored start and end plus
-   ``pre_event_s``/``post_event_s``). Triggers that started before the
-   latest stored end are *consumed*: the history fed next cannot detect an
-   event a second time.
+   queue of assessments (the window:
+   :meth:`~service.workers.building.WorkerConfig.event_window` of the stored start
+   and end). Triggers that started before the latest stored end are *consumed*:
+   the history fed next cannot detect an event a second time.
 2. :func:`history` reads the chunks the detector needs, in seq order per
    device: those received in the last ``buffer_s`` (a coincidence forming when
-   the process died) and, from data time ``pre_event_s`` before the oldest
-   unfinished event's start, the data of that event, however old. They go
+   the process died) and, from the start of the oldest unfinished event's window,
+   the data of that event, however old. They go
    through the same path as ingest (:meth:`Workers.on_ingest`).
 
 An event assessed before the crash is not run again: it is ``assessed`` in the
@@ -89,11 +89,10 @@ def plan(session: Session, building_id: str, config: WorkerConfig) -> Plan:
     for ev in unfinished:
         if ev.status == "open":  # its own triggers must stay free to extend it
             consumed = min(consumed, ev.start_ns - 1)
-    history_from = (
-        min(ev.start_ns for ev in unfinished) - config.ns(config.pre_event_s)
-        if unfinished
-        else None
-    )
+    history_from = None
+    if unfinished:
+        first = min(ev.start_ns for ev in unfinished)
+        history_from = config.event_window(first, first)[0]
     return Plan(building_id, tuple(unfinished), consumed, history_from)
 
 

@@ -7,7 +7,7 @@ motion, 2 phones per floor) is assessed directly with
 loopback ports): over HTTP and over zenoh on SQLite, and over zenoh on
 PostgreSQL. The workers must detect the event, end it, assess it, and
 ``GET /v1/buildings/{id}/assessment`` must return a CONTRACT §3 document with
-the direct tag and story drifts within 1 %.
+the direct tag, and every story drift and band edge within 0.5 %.
 """
 
 from __future__ import annotations
@@ -51,18 +51,23 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
-@pytest.fixture(scope="module")
-def sim_folder(tmp_path_factory):
+def simulated_folder(tmp_path_factory, seed: int):
+    """demo-4story, a 20-s stochastic ground motion of 0.35 g, 2 phones per floor."""
     building = json.loads(
         (resources.files("clients.sim") / "buildings" / "demo-4story.json").read_text()
     )
     motion = groundmotion.stochastic_ground_motion(
-        duration_s=20.0, pga_m_s2=0.35 * G_TO_M_S2, seed=7
+        duration_s=20.0, pga_m_s2=0.35 * G_TO_M_S2, seed=seed
     )
     result = scenario.simulate_scenario(
-        motion, building, scenario.default_phones(len(building["story_heights_m"]), 2), seed=7
+        motion, building, scenario.default_phones(len(building["story_heights_m"]), 2), seed=seed
     )
     return scenario.write_scenario(result, tmp_path_factory.mktemp("e2e") / "demo-hall")
+
+
+@pytest.fixture(scope="module")
+def sim_folder(tmp_path_factory):
+    return simulated_folder(tmp_path_factory, 7)
 
 
 @pytest.fixture(scope="module")
@@ -127,15 +132,23 @@ def check_contract_shape(doc: dict, n_stories: int) -> None:
         assert all({"device_id", "reason"} <= set(r) for r in floor["devices_rejected"])
 
 
+SAME_ANSWER_REL = 0.005
+"""The service and ``quaketag assess`` on the same folder: every story drift and band edge."""
+
+
 def check_same_answer(served: dict, direct: dict) -> None:
     assert served["building_id"] == direct["building_id"]
     assert served["tag"] == direct["tag"]
     for got, want in zip(served["stories"], direct["stories"], strict=True):
         assert got["source"] == want["source"]
-        if want["peak_idr"] is None:
-            assert got["peak_idr"] is None
-        else:
-            assert got["peak_idr"] == pytest.approx(want["peak_idr"], rel=0.01)
+        for key in ("peak_idr", "peak_idr_low", "peak_idr_high"):
+            if want.get(key) is None:
+                assert got.get(key) is None, (got["story"], key)
+            else:
+                assert got[key] == pytest.approx(want[key], rel=SAME_ANSWER_REL), (
+                    got["story"],
+                    key,
+                )
     assert [f["devices_used"] for f in served["floors"]] == [
         f["devices_used"] for f in direct["floors"]
     ]
@@ -163,6 +176,18 @@ def test_replay_over_http_on_sqlite(sim_folder, direct, tmp_path):
     for floor in direct["floors"]:
         tr = stream.select(location=f"{floor['floor']:02d}")[0]
         assert np.nanmax(np.abs(tr.data)) > 0.1  # m/s^2: the shaking is in it
+
+
+def test_the_service_sees_all_of_a_folder_whose_quiet_outlasts_the_detrigger(
+    tmp_path_factory, tmp_path
+):
+    """Seed 2's shaking ends 1.2 s past the last trigger's end + 20 s; a window cut there
+    moved a story drift by 4 % and a band edge by 13 % (``WorkerConfig.event_window``)."""
+    folder = simulated_folder(tmp_path_factory, 2)
+    served = serve_and_replay(
+        folder, tmp_path, f"sqlite:///{tmp_path / 'q.db'}", "http", chain_processes=0
+    )
+    check_same_answer(served, assess_folder(folder))
 
 
 def test_replay_over_zenoh_on_sqlite_with_the_process_pool(sim_folder, direct, tmp_path):

@@ -186,7 +186,7 @@ def test_two_floors_make_one_event_that_ends_after_the_quiet_and_is_assessed_onc
     (event,) = events(rig.sessions)
     end_s = event.end_time.timestamp() - T0_NS / 1e9
     assert BURST[1] < end_s < BURST[1] + 10.0  # the last trigger's end, after the burst
-    # the assessment waits for data up to end + post_event_s (20 s) or an idle building
+    # the assessment waits for data up to end + post_event_s (40 s) or an idle building
     assert event.status == "closed" and rig.chain.readings == []
     rig.clock.now += 5.0  # idle_timeout_s of wall time without data
     rig.workers.tick()
