@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 from pipeline.tagging import TAGS
 from pipeline.times import iso_utc
 from service.errors import NotFound
-from service.store import events, sql
+from service.store import events, records, sql
 from service.store.models import Assessment, Event, utc_now
 
 
@@ -32,7 +32,9 @@ def save_assessment(
     """Store one assessment (CONTRACT §3, plus ``provenance``) and set its event ``assessed``.
 
     ``result`` is what :func:`pipeline.chain.assess` returns; its
-    ``provenance`` (effective config included) goes to its own column. With
+    ``provenance`` (effective config included) goes to its own column, its
+    ``records`` (``keep_records``), when present, to ``floor_records``
+    (:func:`service.store.records.add_floor_records`). With
     ``event_id`` the assessment joins that event (a re-assessment after late
     data, or the detector's event), which becomes ``assessed``; without it
     a new event is made from ``result["event"]``. Non-finite floats are
@@ -73,7 +75,7 @@ def save_assessment(
             )
         event.status = "assessed"
         event.updated_at = now
-    doc = {k: v for k, v in result.items() if k != "provenance"}
+    doc = {k: v for k, v in result.items() if k not in ("provenance", "records")}
     if not doc.get("event") and event.start_time and event.end_time:
         # the chain found no shaking in the data (an "unknown" result without its own
         # window): the stored document carries the detector's event, as CONTRACT §3 asks
@@ -92,6 +94,8 @@ def save_assessment(
     )
     session.add(assessment)
     session.flush()
+    if result.get("records") is not None:
+        records.add_floor_records(session, assessment.id, result["records"])
     return event, assessment
 
 
