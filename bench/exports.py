@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -30,7 +29,7 @@ import numpy as np
 
 from bench.ingest import describe_machine, machine_text
 from bench.paths import RESULTS_DIR
-from service.demo import free_port, wait_assessment, wait_ready
+from service.demo import free_port, stop, wait_assessment, wait_ready
 from service.settings import DEV_ADMIN_KEY
 
 PARALLEL = 20
@@ -110,12 +109,7 @@ def run(workdir: Path) -> dict:
         ((lone_status, lone_s, size),) = parallel_gets(url, 1)
         answers = parallel_gets(url, PARALLEL)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
     latencies = np.array([s for _, s, _ in answers])
     return {
         "building": BUILDING_ID,

@@ -18,42 +18,35 @@ from cli.offline import cmd_simulate
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """The service: REST API, zenoh ingest, workers and store (``service.serve``)."""
-    import logging
+    from service.serve import Service, run
 
+    overrides: dict = {}
+    if args.zenoh_listen is not None:
+        overrides["zenoh_listen"] = [args.zenoh_listen]
+    settings = _service_settings(args, "quaketag serve", **overrides)
+    service = Service(settings, host=args.host, port=args.port)
+    return _started(lambda: run(service, announce=_announce))
+
+
+def _announce(line: str) -> None:
+    print(line, flush=True)
+
+
+def _started(run) -> int:
+    """``run()``, its start-up failures (a port taken, a database away) a one-line CliError."""
     import zenoh
     from sqlalchemy.exc import SQLAlchemyError
 
-    from service.serve import Service, run
-    from service.settings import DEV_ADMIN_KEY, Settings, with_dev_admin_key
-
-    overrides: dict = {}
-    if args.data_dir is not None:
-        overrides["data_dir"] = Path(args.data_dir)
-    if args.database_url is not None:
-        overrides["database_url"] = args.database_url
-    if args.zenoh_listen is not None:
-        overrides["zenoh_listen"] = [args.zenoh_listen]
-    settings, dev_key = with_dev_admin_key(Settings(**overrides))
-    if dev_key:
-        print(
-            f"quaketag serve: QUAKETAG_ADMIN_KEY is not set; registration uses the development "
-            f"admin key {DEV_ADMIN_KEY!r} (set QUAKETAG_ADMIN_KEY outside development)",
-            flush=True,
-        )
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    logging.getLogger("alembic").setLevel(logging.WARNING)  # /readyz asks it every call
-    service = Service(settings, host=args.host, port=args.port)
     try:
-        return run(service, announce=lambda line: print(line, flush=True))
+        return run()
     except (OSError, RuntimeError, zenoh.ZError, SQLAlchemyError) as exc:
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CliError(f"could not start: {first_line}") from exc
 
 
-def _scale_out_settings(args: argparse.Namespace, prog: str, **overrides):
-    """Settings of ``quaketag api`` / ``worker``: arguments over ``QUAKETAG_*`` over defaults."""
+def _service_settings(args: argparse.Namespace, prog: str, **overrides):
+    """Settings of ``quaketag serve`` / ``api`` / ``worker``: arguments over ``QUAKETAG_*``
+    over defaults; logging set up."""
     from service.settings import DEV_ADMIN_KEY, Settings, with_dev_admin_key
 
     if args.data_dir is not None:
@@ -72,15 +65,12 @@ def _scale_out_settings(args: argparse.Namespace, prog: str, **overrides):
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    logging.getLogger("alembic").setLevel(logging.WARNING)
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # /readyz asks it every call
     return settings
 
 
 def cmd_api(args: argparse.Namespace) -> int:
     """REST API and ingest only; ``quaketag worker`` processes assess (``service.serve``)."""
-    import zenoh
-    from sqlalchemy.exc import SQLAlchemyError
-
     from service.serve import Service, run
 
     overrides: dict = {}
@@ -88,21 +78,15 @@ def cmd_api(args: argparse.Namespace) -> int:
         overrides["zenoh_listen"] = [args.zenoh_listen]
     if args.zenoh_connect is not None:
         overrides["zenoh_connect"] = [args.zenoh_connect]
-    settings = _scale_out_settings(args, "quaketag api", **overrides)
+    settings = _service_settings(args, "quaketag api", **overrides)
     service = Service(
         settings, host=args.host, port=args.port, with_workers=False, with_zenoh=not args.no_zenoh
     )
-    try:
-        return run(service, announce=lambda line: print(line, flush=True), prog="quaketag api")
-    except (OSError, RuntimeError, zenoh.ZError, SQLAlchemyError) as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CliError(f"could not start: {first_line}") from exc
+    return _started(lambda: run(service, announce=_announce, prog="quaketag api"))
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
     """Detection and assessment of the buildings this process leases (``service.worker``)."""
-    from sqlalchemy.exc import SQLAlchemyError
-
     from service.worker import WorkerService, run
 
     if args.chain_processes < 0:
@@ -110,13 +94,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     overrides: dict = {}
     if args.name is not None:
         overrides["worker_name"] = args.name
-    settings = _scale_out_settings(args, "quaketag worker", **overrides)
+    settings = _service_settings(args, "quaketag worker", **overrides)
     service = WorkerService(settings, chain_processes=args.chain_processes)
-    try:
-        return run(service, announce=lambda line: print(line, flush=True))
-    except (OSError, RuntimeError, SQLAlchemyError) as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CliError(f"could not start: {first_line}") from exc
+    return _started(lambda: run(service, announce=_announce))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -356,6 +356,16 @@ def _check_position(
     return acc, problems
 
 
+def position_problems(by_position: Mapping, *, missing: str) -> list[str]:
+    """What is wrong with the keys of a mapping of the six positions: each position it lacks
+    (``"<key>: <missing>"``) and any key that is not one."""
+    problems = [f"{key}: {missing}" for key in POSITIONS if key not in by_position]
+    unknown = sorted(str(key) for key in by_position if key not in POSITIONS)
+    if unknown:
+        problems.append(f"unknown position(s) {unknown}; expected keys are {POSITIONS}")
+    return problems
+
+
 def six_position_calibration(
     recordings: Mapping[str, np.ndarray],
     *,
@@ -400,10 +410,7 @@ def six_position_calibration(
     if not isinstance(recordings, Mapping):
         raise ValueError(f"recordings must map {POSITIONS} to arrays, got {type(recordings)}.")
 
-    problems = [f"{key}: missing" for key in POSITIONS if key not in recordings]
-    unknown = sorted(str(key) for key in recordings if key not in POSITIONS)
-    if unknown:
-        problems.append(f"unknown position(s) {unknown}; expected keys are {POSITIONS}")
+    problems = position_problems(recordings, missing="missing")
     expected = expected_readings_m_s2()
     arrays: list[np.ndarray] = []
     for k, key in enumerate(POSITIONS):

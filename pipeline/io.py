@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import contract
-from pipeline.calibration import POSITIONS, Calibration
+from pipeline.calibration import POSITIONS, Calibration, position_problems
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 __all__ = [
@@ -550,10 +550,7 @@ def read_six_positions(paths: Mapping[str, str | Path]) -> dict[str, np.ndarray]
     """
     if not isinstance(paths, Mapping):
         raise ValueError(f"paths must map {POSITIONS} to files, got {type(paths)}.")
-    problems = [f"{key}: no file given" for key in POSITIONS if key not in paths]
-    unknown = sorted(str(key) for key in paths if key not in POSITIONS)
-    if unknown:
-        problems.append(f"unknown position(s) {unknown}; expected keys are {POSITIONS}")
+    problems = position_problems(paths, missing="no file given")
     out: dict[str, np.ndarray] = {}
     devices: dict[str, list[str]] = {}
     for key in POSITIONS:

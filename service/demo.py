@@ -67,6 +67,16 @@ def wait_assessment(api: str, building_id: str, timeout_s: float) -> dict:
     raise RuntimeError(f"no assessment of {building_id} over REST within {timeout_s:.0f} s")
 
 
+def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """SIGTERM ``proc``, kill it if it has not exited within ``timeout_s``; its exit status."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
 def run_demo(folder: Path, simulate) -> int:
     """The demo (module docstring); ``simulate(out)`` writes the contract folder."""
     from clients.replay import replay
@@ -119,12 +129,7 @@ def run_demo(folder: Path, simulate) -> int:
         events = httpx.get(f"{api}/v1/events", params={"building_id": building_id}).json()
     finally:
         if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop(proc)
     if proc.returncode != 0:
         raise RuntimeError(f"quaketag serve exited with status {proc.returncode} on SIGTERM")
 
