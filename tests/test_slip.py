@@ -1,4 +1,4 @@
-"""Sliding detection (pipeline.slip) against closed forms and the SSDFM simulator.
+"""Sliding detection (pipeline.slip, pipeline.kcof) against closed forms and the SSDFM simulator.
 
 Truth comes from clients.sim: a stochastic ground motion shakes a phone lying on it
 (clients.sim.friction.simulate_ssdfm, seed §2.1.2), and a Galaxy S7 model
@@ -27,7 +27,7 @@ from scipy import signal
 
 from clients.sim import friction, sensor
 from clients.sim.groundmotion import pad_quiet, stochastic_ground_motion
-from pipeline import slip
+from pipeline import kcof, slip
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 FS_SIM_HZ = 1000.0
@@ -132,22 +132,22 @@ def test_horizontal_acceleration_rejects_bad_input(acc, pre_event):
 def test_outlier_step_drops_the_lowest_forty_percent_by_rank():
     mag = np.array([5.0, 1.0, 4.0, 2.0, 3.0, 2.0, 9.0, 8.0, 7.0, 6.0])
     index = np.arange(10)
-    kept = slip.drop_low_outliers(index, mag, 0.4)  # floor(0.4 * 10) = 4 go: 1, 2, 2, 3
+    kept = kcof.drop_low_outliers(index, mag, 0.4)  # floor(0.4 * 10) = 4 go: 1, 2, 2, 3
     np.testing.assert_array_equal(kept, [0, 2, 6, 7, 8, 9])
     # 7 points: floor(2.8) = 2 go; the tie at 2.0 goes earlier-first
-    kept7 = slip.drop_low_outliers(np.array([0, 1, 3, 5, 6, 7, 8]), mag, 0.4)
+    kept7 = kcof.drop_low_outliers(np.array([0, 1, 3, 5, 6, 7, 8]), mag, 0.4)
     np.testing.assert_array_equal(kept7, [0, 5, 6, 7, 8])
     with pytest.raises(ValueError):
-        slip.drop_low_outliers(index, mag, 1.0)
+        kcof.drop_low_outliers(index, mag, 1.0)
 
 
 def test_step_six_removes_isolated_points():
     index = np.array([10, 12, 13, 30, 50, 54, 60, 100])
-    kept = slip.drop_isolated(index, 4)  # Th_d = 0.02 s at 200 Hz
+    kept = kcof.drop_isolated(index, 4)  # Th_d = 0.02 s at 200 Hz
     np.testing.assert_array_equal(kept, [10, 12, 13, 50, 54])
-    assert slip.drop_isolated(np.array([7]), 4).size == 0
+    assert kcof.drop_isolated(np.array([7]), 4).size == 0
     with pytest.raises(ValueError):
-        slip.drop_isolated(np.array([5, 5, 6]), 4)
+        kcof.drop_isolated(np.array([5, 5, 6]), 4)
 
 
 def test_step_six_runs_inside_estimate_kcof():
@@ -158,7 +158,7 @@ def test_step_six_runs_inside_estimate_kcof():
     mag[500:600] = level  # ...except this 0.5 s plateau
     for i in (900, 1200, 1500):  # and three isolated flat spots high above it
         mag[i - 1 : i + 2] = mag[i]
-    est = slip.estimate_kcof(mag, fs, max_level_cv=1.0)
+    est = kcof.estimate_kcof(mag, fs, max_level_cv=1.0)
     assert est.identified
     assert np.all((est.plateau_index > 500) & (est.plateau_index < 600))
     assert est.mu_k == pytest.approx(level / STANDARD_GRAVITY_M_S2, rel=1e-12)
@@ -172,10 +172,10 @@ def test_clipped_sine_gives_its_plateau_exactly():
     mu_k = 0.2
     plateau = mu_k * STANDARD_GRAVITY_M_S2
     mag = np.minimum(np.abs(5.0 * np.sin(2 * np.pi * 1.3 * t)), plateau)
-    est = slip.estimate_kcof(mag, fs)
+    est = kcof.estimate_kcof(mag, fs)
     assert est.identified
     assert est.mu_k == pytest.approx(mu_k, rel=1e-12)
-    mask = slip.threshold_mask(mag, est.mu_k, fs=fs, threshold_factor=1.0 - 1e-9)
+    mask = kcof.threshold_mask(mag, est.mu_k, fs=fs, threshold_factor=1.0 - 1e-9)
     np.testing.assert_array_equal(mask, mag >= plateau * (1.0 - 1e-9))
 
 
@@ -195,7 +195,7 @@ def test_kcof_of_sliding_phones(surface):
         assert est.identified, est.reason
         errors.append(est.mu_k / mu_k - 1.0)
         assert est.plateau_index.size >= 40
-        assert est.level_cv <= slip.MAX_LEVEL_CV
+        assert est.level_cv <= kcof.MAX_LEVEL_CV
     assert max(abs(e) for e in errors) <= KCOF_TOLERANCE, errors
     assert abs(np.mean(errors)) <= 0.05, errors
 
@@ -252,9 +252,9 @@ def test_dilation_sign_widens_or_narrows_runs():
     mag = np.zeros(40)
     mag[10:20] = 3.0
     mu_k = 2.0 / STANDARD_GRAVITY_M_S2
-    base = slip.threshold_mask(mag, mu_k, fs=FS_HZ)
-    wide = slip.threshold_mask(mag, mu_k, fs=FS_HZ, dilation_s=2 / FS_HZ)
-    narrow = slip.threshold_mask(mag, mu_k, fs=FS_HZ, dilation_s=-2 / FS_HZ)
+    base = kcof.threshold_mask(mag, mu_k, fs=FS_HZ)
+    wide = kcof.threshold_mask(mag, mu_k, fs=FS_HZ, dilation_s=2 / FS_HZ)
+    narrow = kcof.threshold_mask(mag, mu_k, fs=FS_HZ, dilation_s=-2 / FS_HZ)
     assert np.flatnonzero(base).tolist() == list(range(10, 20))
     assert np.flatnonzero(wide).tolist() == list(range(8, 22))
     assert np.flatnonzero(narrow).tolist() == list(range(12, 18))
@@ -273,7 +273,7 @@ def test_edges_bound_the_plateaus_of_a_clean_stick_slip_record():
     slide = np.full(40, plateau)  # 0.2 s sliding
     mag = np.tile(np.concatenate([stick, slide]), 12)
     truth = np.tile(np.concatenate([np.zeros(60, bool), np.ones(40, bool)]), 12)
-    est = slip.edge_kcof(mag, fs)
+    est = kcof.edge_kcof(mag, fs)
     assert est.mu_k == pytest.approx(0.2, rel=1e-9)
     segments = est.segment_mask(mag.size)
     assert np.all(mag[segments] == plateau)  # nothing but plateau is chosen...

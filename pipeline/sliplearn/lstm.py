@@ -46,7 +46,8 @@ from scipy import ndimage, signal
 from torch import nn
 
 from pipeline.checks import sampling_rate_hz
-from pipeline.slip import SlipInput, SlipResult, dilate_mask, register_slip_method
+from pipeline.kcof import dilate_mask
+from pipeline.slip import SlipInput, SlipResult, register_slip_method
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 __all__ = [
