@@ -22,9 +22,10 @@ Corroboration (RELIABILITY_TESTS E5, bench/sybil.py):
 - The mean weighs every phone the same (``weight_cap_quantile`` 0). The
   noise variances are what the phones themselves supply; with
   inverse-variance weights two phones that report (or fake) quiet sensors
-  outweighed three honest floor mates, which were then dropped as the
-  outliers. With equal weights the floor's honest phones keep the consensus
-  unless the phones that agree with each other outnumber them.
+  can outweigh three honest floor mates, which are then dropped as the
+  outliers (docs/design-notes.md). With equal weights the floor's honest
+  phones keep the consensus unless the phones that agree with each other
+  outnumber them.
 - A phone that disagrees on more than ``window_fraction`` of a ``window_s``
   window is dropped for that whole window: its samples that happen to fall
   inside the tolerance (a fake sine near its zero crossings) would otherwise

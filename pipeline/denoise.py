@@ -3,7 +3,8 @@
 :func:`denoise_modwpt` is the seed's method (MODWPT shrinkage, seed §3.6.2 and §5.2.1);
 :func:`denoise_modwt` and :func:`lowpass_butterworth` are the two methods it is compared with
 (seed Fig. 3-7). The seed fixes neither a threshold rule nor its parameters; the ones here are
-documented below and the defaults were chosen with ``python -m bench.denoise``.
+documented below and the defaults were chosen with ``python -m bench.denoise`` (its figures:
+docs/design-notes.md, "pipeline/denoise.py").
 
 Thresholding rule (both wavelet methods)
 ----------------------------------------
@@ -28,14 +29,11 @@ stillness); otherwise it is estimated robustly from the coefficients least touch
 ``sqrt(2) * MAD / 0.6745`` of the level-1 MODWT wavelet coefficients (MODWT, Percival & Walden's
 estimator).
 
-Why the defaults (db4, level 4, hard, k = 2.5): on simulated Galaxy S7 records of phones on a
-bare surface and in a shell (``bench.denoise``), a phone's own record carries much genuine
+Why the defaults (db4, level 4, hard, k = 2.5): a phone's own record carries much genuine
 content above 12.5 Hz (stick-slip jumps, the stuck contact's ringing), and the universal
-threshold (k of about 4.3 for 50 s at 200 Hz) removed enough of it that the RMSE against the
-noise-free record fell only about 6 % below the raw record's; k = 2.5 with hard shrinkage gave
-about 23 % (garrote at k = 1.5 was as good; soft shrinkage biases every kept coefficient and was
-worse at every k). Hard shrinkage also leaves large coefficients, hence jump heights, unbiased.
-The wavelet (db2 to sym8) and level (3 to 5) changed the RMSE by under 2 %.
+threshold (k of about 4.3 for 50 s at 200 Hz) removes much of it; a lower k with hard shrinkage
+keeps more of it. Soft shrinkage biases every kept coefficient; hard shrinkage leaves large
+coefficients, hence jump heights, unbiased. The wavelet and level matter little.
 
 Boundaries and gaps
 -------------------

@@ -25,8 +25,7 @@ Cost: both steps are vectorised numpy, O(n log n) at worst (``searchsorted``),
 with Python loops only over detected bursts and glitches (a few per minute).
 Memory is a handful of float arrays the size of the input and of the grid:
 about 180 bytes per sample at peak, so 150 s at 200 Hz (30 000 samples) needs
-~5 MB transiently per phone. Measured: 25 such phones clean, resample and
-map back in 0.12 s on one CPU core of the development machine.
+~5 MB transiently per phone (a timing: docs/design-notes.md).
 """
 
 from __future__ import annotations

@@ -4,10 +4,9 @@ Not in the seed, whose shake-table floors stayed elastic. Step 5 must high-pass
 the floor accelerations before integrating (seed §5.2.6 plus the SNR corner of
 :func:`pipeline.integrate.snr_corner_hz`, 0.05-0.5 Hz), and a story that yields
 moves in long one-sided plastic excursions whose content lies below that corner:
-on the bench's red 4-story buildings the high-pass alone loses 31-53 % of the
-story peaks *with noise-free floor records*. Integrating lower only trades that
-loss for the phones' noise. Something other than integration has to tell the low
-band.
+the high-pass alone loses a large part of such a story's peak *even with
+noise-free floor records*. Integrating lower only trades that loss for the
+phones' noise. Something other than integration has to tell the low band.
 
 The physics that does: Newton's second law for the part of the building above
 story k. The story's restoring force (its frame plus its damping) carries the
@@ -38,18 +37,14 @@ whose fit does not explain its high-passed drift (R^2 below ``min_r2``, or a
 flexibility of the wrong sign) keeps the plain high-passed drift.
 
 Plastic terms fitted to a story that stayed elastic fit the phones' errors and
-add them to its low band (on four of the bench's green stories, errors of +55 to
-+90 %), so a story is taken to have flowed only when both (a) its drift
-outgrew its force (:func:`_apparent_ductility` at least ``min_ductility``) and
+add them to its low band, so a story is taken to have flowed only when both (a)
+its drift outgrew its force (:func:`_apparent_ductility` at least ``min_ductility``) and
 (b) the plastic terms remove ``min_plastic_cut`` of what the elastic fit leaves;
 each plastic share is bounded (``PLASTIC_SHARE_MAX``). Stories that yielded only a
 little (ductility 2-3) mostly fail (a) and keep the elastic model's low band: the
 restoration recovers the large plastic excursions, not the small ones.
 
-Measured on noise-free floor records of the simulator (tests/test_shear.py, 4
-stories, 0.5 Hz corner): the high-pass alone loses 38 % and 53 % of the two
-stories past ductility 6, restored they are within 3 %; elastic stories stay
-within 5 %. On the phones' records, see bench/results/assess.md.
+Measured losses and errors: docs/design-notes.md, "pipeline/shear.py".
 """
 
 from __future__ import annotations
@@ -75,9 +70,7 @@ FORCE_SMOOTHING_CORNERS = 4.0
 PLASTIC_SHARE_MAX = 2.0
 """Upper bound of an interval's plastic drift over the drift its high-passed velocity
 accumulated: all of a flow's drift is plastic, but the high-pass under-counts a long
-flow. Unbounded, the noise-free red building of tests/test_shear.py gives medians of
-1.1-1.5 per story (and a few short intervals far out); a bound of 1 there loses 13-31 %
-of the peaks, 2 loses 2-13 %."""
+flow, so the bound is above 1 (docs/design-notes.md, "pipeline/shear.py")."""
 
 MIN_R2 = 0.8
 """Share of the high-passed drift's variance the force model must explain to be used."""
@@ -204,10 +197,7 @@ def _apparent_ductility(d: np.ndarray, push: np.ndarray, elastic: np.ndarray) ->
     The flexibility is fitted where the force stays under half its peak, where every
     story is elastic. An elastic story comes out near 1, one that yielded (its drift
     grew while its force levelled off) above, though its high-passed peak has lost
-    some of that growth. With the phones' noise, on five bench scenarios
-    (a diagnostic run for issue 3, in its note): 26 of 28 elastic
-    stories 1.05-1.49 (b10-green-2's top two 1.66 and 3.06); the 6 stories of
-    b4-red-0 and b4-yellow-1 past twice their yield drift 1.56-3.32.
+    some of that growth (values on bench scenarios: docs/design-notes.md).
     """
     small = np.abs(push) <= 0.5 * np.abs(push).max()
     if small.sum() <= elastic.shape[1]:

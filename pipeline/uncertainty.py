@@ -185,8 +185,9 @@ def noise_peak_bias(
 ) -> np.ndarray:
     """Per story, how far the phones' noise lifts the peak drift ratio (>= 0).
 
-    A peak of |signal + noise| sits above the signal's peak on average: in a tall
-    green building the drift noise is 10-20 % of a story's peak. The bias is estimated
+    A peak of |signal + noise| sits above the signal's peak on average, by a share
+    that matters where the drift noise is a sizeable part of a story's peak (a tall
+    green building; docs/design-notes.md). The bias is estimated
     the bootstrap's way, with the estimate ``idr`` (samples, stories) standing in for
     the truth: the mean over noise draws (:func:`noise_drift_draws`, at the estimate's
     corner) of peak(estimate + noise) less peak(estimate), both at the draws' rate.

@@ -28,15 +28,14 @@ up to 300 epochs.
 
 Class balance
 -------------
-Sliding is rare in building records (about 1.3 % of the training windows with zero crossings,
-5 % of the samples inside the shaking, against about half on the seed's shake table), and a
-classifier fitted to that prior calls too much sticking, while one fitted to balanced classes
-calls far too much sliding (a sweep is in bench/results/slip_classifiers.md). Training windows
+Sliding is rare in building records (a few per cent of the samples inside the shaking, against
+about half on the seed's shake table), and a classifier fitted to that prior calls too much
+sticking, while one fitted to balanced classes calls far too much sliding (a sweep is in
+bench/results/slip_classifiers.md). Training windows
 therefore carry weights (:func:`class_weights`) under which a sliding window counts
 ``SLIDE_WEIGHT`` = 3 times what it counts in the training set as it is: recall comes first
 (sliding taken for sticking is the critical error, seed §4.4.2) at little cost in accuracy
-(grouped CV on the train split, active part, MLP: 97.0 % accuracy / 72.0 % recall at weight 1,
-96.5 % / 81.8 % at 3, 93.3 % / 93.7 % with balanced classes).
+(figures: docs/design-notes.md, "pipeline/sliplearn/classical.py").
 
 Training sets are capped: beyond ``MAX_TRAIN_WINDOWS`` (LDA, KDA, MLP: 15,000) or
 ``MAX_SVM_TRAIN_WINDOWS`` (SVM: 4,000; its fit grows as n^2 and its support vectors are what is
@@ -57,10 +56,7 @@ records the segmentation it was trained with. :func:`train_shipped` writes both 
 data folder, deterministic for a seed. The shipped files use the original features (the
 numpy predictor implements standardisation + classifier only).
 
-Measured (bench/results/slip_classifiers.md, held-out Kobe and Hector Mine records, 129 phones,
-active part, where 4.9 % of the samples slide and calling all sticking scores 95.0 %): shipped
-SVM 97.5 % accuracy / 78.8 % slip recall, shipped MLP 97.4 % / 81.4 %; the KCOF threshold
-method 97.7 % / 81.2 %. The best recall, 89.0 % at 97.1 %, is the SVM on KDA features.
+Their scores on held-out records: bench/results/slip_classifiers.md.
 
 Slip methods ``"svm"`` and ``"mlp"`` (:data:`pipeline.slip.SLIP_METHODS`) are registered when
 this module is imported: the phone is cut into the model's windows, every window is classified,

@@ -43,10 +43,9 @@ Windows (seed §4.3.3)
   ``window_s`` (0.25, 0.5, 0.75, 1, 2, 3 s; ``round(window_s * fs)`` samples); the last,
   shorter remainder is a window of its own so that every sample gets a label.
 
-Majority labels cap what any window classifier can reach: on the simulated building set
-(bench/results/slip_classifiers.md) sliding runs last a median 0.13 s (the seed's shake table:
-0.67 s on average), and giving every held-out window its true majority label recovers 85 % of
-the sliding samples with zero crossings, 83 % with 0.25 s windows and 61 % with 3 s windows.
+Majority labels cap what any window classifier can reach: sliding runs in buildings are
+short against most windows, so a window's majority label misses the sliding samples of the
+runs it holds, the more the longer the window (figures: docs/design-notes.md).
 
 Windows always tile the record: ``bounds`` is a (k, 2) int array of ``[start, stop)`` with
 ``bounds[0, 0] = 0``, ``bounds[i, 1] = bounds[i + 1, 0]`` and ``bounds[-1, 1] = n``.

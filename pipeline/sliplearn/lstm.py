@@ -27,8 +27,8 @@ Long records
 ------------
 Inference cuts a record into windows of WINDOW_S with CONTEXT_S of overlap on each side, runs
 them as one batch, and keeps every window's central part; a phone's 90 s record is then a
-batch of 6 short sequences instead of one 9,000-step sequence, which is what makes 25 phones
-fit in about a second on two CPU cores.
+batch of 6 short sequences instead of one 9,000-step sequence, which is what makes a
+building's phones fast to classify (a timing: docs/design-notes.md).
 """
 
 from __future__ import annotations
@@ -70,9 +70,8 @@ WINDOW_S = 16.0
 """Central part of each inference window, s."""
 
 CONTEXT_S = 1.0
-"""Overlap read on each side of a window and thrown away, s. Measured on 25 phones x 90 s:
-16 s windows with 1 s of context change 2 of 6,667 sliding samples against 8 s with 2 s, and
-take 0.86 s instead of 1.39 s (fewer samples read twice)."""
+"""Overlap read on each side of a window and thrown away, s (with WINDOW_S, chosen for speed
+at an unchanged mask: docs/design-notes.md)."""
 
 DERIVATIVE_SCALE_G_S = 10.0
 """Input 2 is d|a_bar|/dt divided by this many g per second."""

@@ -2,12 +2,11 @@
 
 Not in the seed (its phones shared one shake table and one clock). Step 2
 (:func:`pipeline.timebase.clock_offsets.estimate_clock_offsets`) ties floors together through a
-rank-2 subspace of their low-passed motion; on the bench's 10-story green
-buildings that subspace model is biased by tens of ms in a smooth pattern over
-height (the modes it leaves out are absorbed as delays), so step 2 leans on the
-phones' NTP clocks, about 10 ms per floor. Drift is a small difference of large
-floor motions, and 10 ms between two floors is several percent of a green
-story's drift.
+rank-2 subspace of their low-passed motion; on a tall building that subspace model
+is biased in a smooth pattern over height (the modes it leaves out are absorbed as
+delays), so step 2 leans on the phones' NTP clocks, about 10 ms per floor. Drift is
+a small difference of large floor motions, and 10 ms between two floors is several
+percent of a green story's drift.
 
 A linear, classically damped building excited at its base has, at every
 frequency, the absolute-acceleration transmissibility from the ground to floor f
@@ -31,15 +30,12 @@ imaginary parts. The modes are found greedily: the first mode's frequency
 starts the fit, then a mode is added where the relative misfit spectrum peaks,
 as long as it explains at least ``MIN_GAIN`` more of the floors' energy.
 
-On the bench's green buildings (bench/assess.py, the simulator's clocks and
-the phones' anti-alias delays as the truth) the floors' time bases came within
-0.7-2.9 ms rms of the truth, where step 2 had left them 2-14 ms rms off; on
-tests/test_modal.py's OpenSees frame the delays are recovered within
-1.5 ms. The model holds only while the building is linear: the fit is refused when
+The model holds only while the building is linear: the fit is refused when
 it explains less than ``min_explained`` of the energy (a yielding building, a
 floor bridged through long slips), and a floor is left alone when its delay's
 jackknife sd is large. The reference floor must be the ground floor: the ratio
-of two floors' modal transmissibilities is not of this form.
+of two floors' modal transmissibilities is not of this form. Measured accuracy:
+docs/design-notes.md, "pipeline/timebase/modal.py".
 """
 
 from __future__ import annotations
@@ -64,8 +60,8 @@ MAX_EVALUATIONS = 200
 more (a yielding building, whose motion the linear model does not hold) is refused."""
 
 MAX_EVALUATIONS_ADDED = 100
-"""The same for a fit with one more mode, which starts from the last fit: on the bench's
-linear buildings those took 7-60 evaluations, on yielding ones up to several hundred."""
+"""The same for a fit with one more mode, which starts from the last fit and so needs fewer
+on a linear building."""
 
 DAMPING_START = 0.05
 """Damping ratio a new mode starts from (the Rayleigh 5 % of a code-designed frame)."""

@@ -124,8 +124,7 @@ def screen_against_clocks(
     MAD about their median) beyond that variance is the model's systematic
     error; an observation more than ``CROSS_FLOOR_OUTLIER_Z`` sd (that error
     included) from the clocks is dropped. The kept ones keep their own sd, so
-    the clocks do not pull every floor (that made the bench's drifts worse;
-    bench/results/assess.md).
+    the clocks do not pull every floor (docs/design-notes.md).
 
     Only floors with at least two synced phones are screened and enter the
     spread (a lone phone's clock may be the one that is off). With fewer than

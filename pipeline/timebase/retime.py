@@ -39,14 +39,14 @@ def modal_retime(
 ) -> Retiming:
     """Each floor's delay against the ground floor from the modal model, where it holds.
 
-    :func:`pipeline.modal.floor_delays` fits the floors observed through at least
+    :func:`pipeline.timebase.modal.floor_delays` fits the floors observed through at least
     ``sync.modal_min_observed_fraction`` of the shaking (a floor bridged through long slips
     is partly the bridge's guess) against the ground floor. Where the model explains at
     least ``sync.modal_min_explained`` of their energy (a linear building), every floor
     whose delay's sd is at most ``sync.modal_max_sd_s`` is moved by its delay.
 
     The phones' offset sd (step 2's, about 10 ms) is kept for the band's clock jitter,
-    although the modal delays are good to 1-3 ms (``sd_ms``): that jitter also carries
+    although the modal delays' own sd (``sd_ms``) is smaller: that jitter also carries
     errors the band has no terms for yet (a yielding story under the high-pass).
     """
     params = cfg.sync
