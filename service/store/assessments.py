@@ -8,6 +8,7 @@ commits: the caller's unit of work does (:func:`service.store.transactions.unit_
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from typing import Any
 
@@ -160,6 +161,14 @@ def assessments_of_building(
     return list(
         session.scalars(query.order_by(Event.start_time.desc(), Assessment.id.desc()).limit(limit))
     )
+
+
+def newest_of_events(session: Session, event_ids: Sequence[int]) -> dict[int, Assessment]:
+    """Event id -> its newest assessment, for the events of ``event_ids`` that have one."""
+    if not event_ids:
+        return {}
+    query = select(Assessment).where(Assessment.event_id.in_(event_ids)).order_by(Assessment.id)
+    return {a.event_id: a for a in session.scalars(query)}
 
 
 def parse_iso_utc(stamp: str) -> datetime:

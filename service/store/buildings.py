@@ -6,6 +6,7 @@ Nothing here commits: the caller's unit of work does
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 from sqlalchemy import select
@@ -21,6 +22,13 @@ from service.store.models import Assessment, Building
 
 def get_building(session: Session, building_id: str) -> Building | None:
     return session.get(Building, building_id)
+
+
+def building_docs(session: Session, building_ids: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """Building id -> its ``building.json`` document, for the ids that are registered."""
+    ids = sorted(set(building_ids))
+    rows = session.scalars(select(Building).where(Building.building_id.in_(ids)))
+    return {b.building_id: b.doc for b in rows}
 
 
 def register_building(session: Session, doc: dict[str, Any]) -> tuple[Building, bool]:

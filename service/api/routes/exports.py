@@ -12,7 +12,6 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.times import iso_utc
@@ -30,10 +29,10 @@ from service.api.routes.buildings import (
 from service.api.schemas import Tag
 from service.errors import NotFound
 from service.store import records as stored_records
-from service.store.assessments import latest_assessment
-from service.store.buildings import get_building, list_buildings
+from service.store.assessments import latest_assessment, newest_of_events
+from service.store.buildings import building_docs, get_building, list_buildings
 from service.store.events import list_events
-from service.store.models import Assessment, Building
+from service.store.models import Building
 
 router = APIRouter(tags=["exports"])
 
@@ -93,19 +92,8 @@ def events_quakeml(
     events = list_events(
         session, starttime=start, endtime=end, building_id=building_id, limit=limit
     )
-    newest: dict[int, Assessment] = {}
-    if events:
-        query = (
-            select(Assessment)
-            .where(Assessment.event_id.in_([e.id for e in events]))
-            .order_by(Assessment.id)
-        )
-        newest = {a.event_id: a for a in session.scalars(query)}
-    ids = sorted({e.building_id for e in events})
-    docs = {
-        b.building_id: b.doc
-        for b in session.scalars(select(Building).where(Building.building_id.in_(ids)))
-    }
+    newest = newest_of_events(session, [e.id for e in events])
+    docs = building_docs(session, (e.building_id for e in events))
     body = exports.events_quakeml(
         [
             exports.DetectedEvent(
