@@ -30,9 +30,7 @@ on. The effective config and every step's record travel in the result's ``proven
 
 from __future__ import annotations
 
-import contextlib
 import math
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -93,24 +91,6 @@ class Stage:
     window: ShakingWindow
 
 
-class StepClock:
-    """Wall seconds spent per step (``provenance.timings_s``; bench/chain reads them)."""
-
-    def __init__(self) -> None:
-        self._totals: dict[str, float] = {}
-
-    @contextlib.contextmanager
-    def __call__(self, step: str):
-        started = time.perf_counter()
-        try:
-            yield
-        finally:
-            self._totals[step] = self._totals.get(step, 0.0) + time.perf_counter() - started
-
-    def totals(self) -> dict[str, float]:
-        return {step: round(s, 4) for step, s in self._totals.items()}
-
-
 def assess_folder(folder: str | Path, config: dict | ChainConfig | None = None) -> dict:
     """Read a contract folder and assess it (see :func:`assess`)."""
     return assess(io.read_folder(folder), config)
@@ -145,7 +125,7 @@ def assess(
         fs=float(cfg.stamps.grid_fs_hz),
         epoch_s=math.floor(min(float(np.min(p.recording.time_s)) for p in phones)),
     )
-    clock = StepClock()
+    clock = provenance.StepClock()
 
     with clock("stamps"):
         phones = [_stamps(p, building, cfg) for p in phones]
@@ -293,7 +273,7 @@ def _detect_slip(phones: list[PhoneState], cfg: ChainConfig) -> list[PhoneState]
 
 
 def _align_until_stable(
-    phones: list[PhoneState], building: Building, cfg: ChainConfig, clock: StepClock
+    phones: list[PhoneState], building: Building, cfg: ChainConfig, clock: provenance.StepClock
 ) -> tuple[list[PhoneState], Stage]:
     """Steps 2 and 4 until no phone is outvoted by its floor mates through much of the
     shaking (:func:`_outvoted`): each round sends the dissenters away, their clocks' pull
@@ -316,7 +296,7 @@ def _align(
     phones: list[PhoneState],
     building: Building,
     cfg: ChainConfig,
-    clock: StepClock,
+    clock: provenance.StepClock,
     *,
     resync: bool,
 ) -> tuple[list[PhoneState], Stage]:
@@ -390,7 +370,11 @@ def _apply_modal_delays(phones: list[PhoneState], delays_s: dict[int, float]) ->
 
 
 def _refuse_unusable(
-    phones: list[PhoneState], stage: Stage, building: Building, cfg: ChainConfig, clock: StepClock
+    phones: list[PhoneState],
+    stage: Stage,
+    building: Building,
+    cfg: ChainConfig,
+    clock: provenance.StepClock,
 ) -> tuple[list[PhoneState], Stage]:
     """Reject the phones with under ``drift.min_usable_fraction`` of the shaking usable and
     fuse again without them (their columns stay, unusable, for the band's draws)."""

@@ -2,11 +2,33 @@
 
 from __future__ import annotations
 
+import contextlib
+import time
+
 import numpy as np
 
 from pipeline import drift, io, shear
 from pipeline.state import PhoneState
 from pipeline.uncertainty import Band
+
+
+class StepClock:
+    """Wall seconds spent per step (``provenance.timings_s``; bench/chain reads them)."""
+
+    def __init__(self) -> None:
+        self._totals: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, step: str):
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._totals[step] = self._totals.get(step, 0.0) + time.perf_counter() - started
+
+    def totals(self) -> dict[str, float]:
+        return {step: round(s, 4) for step, s in self._totals.items()}
+
 
 Rejection = tuple[int, str, str]
 """(floor, device id, reason) of a phone the chain did not use."""
