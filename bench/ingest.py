@@ -813,7 +813,7 @@ def markdown(runs: dict[str, dict]) -> str:
         "noise windows of devices new to "
         "it in one query, and runs all the chunks through the devices' STA/LTA detectors "
         "together (a device's chunks as one piece, all devices in one vectorised call, "
-        "`service.workers.detector.process_many`). In the scale-out topology "
+        "`pipeline.trigger.process_many`). In the scale-out topology "
         "(`-api+worker`) the worker instead reads the stored chunks back every poll (a "
         "query for the keys received in the last 10 s, then the new ones' payloads in one "
         "driver query, `service.store.chunks.chunk_frames`) and decodes them again, "

@@ -19,7 +19,7 @@ them report strong shaking during a real, weak event. This bench measures the sm
    changes the tag and the smallest that makes it red, under the consensus rule before
    E5, the current one, and the current one with the fakes on probation as the service
    puts newly enrolled phones (E4, :mod:`pipeline.probation`) (``RULES``).
-2. The service's event detector (:mod:`service.workers.detector` STA/LTA per device,
+2. The service's event detector (:mod:`pipeline.trigger` STA/LTA per device,
    :mod:`service.workers.coincidence` network rule, default :class:`service.settings.Settings`):
    the same fake recordings, in a building whose real phones are quiet (no earthquake),
    streamed in 1 s chunks; the smallest number of fakes that makes a qualifying
@@ -325,8 +325,8 @@ def chain_attack(
 
 def detector_events(fakes, settings) -> int:
     """Qualifying coincidences when only ``fakes`` shake (the real phones are quiet)."""
+    from pipeline.trigger import StaLta
     from service.workers.coincidence import Interval, coincidences, qualifies
-    from service.workers.detector import StaLta
 
     intervals = []
     for time_s, acc, meta in fakes:

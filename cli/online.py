@@ -115,6 +115,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             admin_key=admin_key,
             zenoh_connect=args.zenoh_connect,
             speed=args.speed,
+            upload=args.upload,
+            pre_trigger_s=args.pre_trigger_s,
             log=lambda line: print(f"quaketag replay: {line}", file=sys.stderr),
         )
     except ReplayError as exc:
@@ -280,6 +282,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         choices=("1", "max"),
         default="max",
         help="1: paced by the recording's clock; max: as fast as the service takes it",
+    )
+    rep.add_argument(
+        "--upload",
+        choices=("stream", "triggered"),
+        default="stream",
+        help="stream: every sample; triggered: each phone's noise window, then only the data "
+        "around its own STA/LTA trigger (CONTRACT §7)",
+    )
+    rep.add_argument(
+        "--pre-trigger-s",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="with --upload triggered: seconds of ring buffer before each phone's trigger "
+        "(0-10, default 2)",
     )
     rep.set_defaults(func=cmd_replay)
 

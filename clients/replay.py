@@ -24,6 +24,11 @@ For a CONTRACT §1-2 folder (``quaketag simulate`` writes them):
    chunks go out interleaved in stamp order, like a fleet of phones; over
    HTTP at ``--speed max`` a phone's chunks of each ``batch_s`` (5 s) slice
    go in one request;
+   With ``--upload triggered`` a phone sends, as a phone that cannot stream all day
+   would (CONTRACT §7), its noise window and then only the chunks around its own
+   trigger (:func:`upload_window`): from ``pre_trigger_s`` (its ring buffer,
+   default 2 s) before its first trigger to ``POST_SHAKING_S`` after its last
+   trigger ends; a phone that never triggers sends its noise window only;
 5. **confirm**: over HTTP every answer lists the stored seqs (the answer
    comes after commit); over zenoh (fire and forget) the replay polls each
    device's ``status`` key (:mod:`protocol.keys`) until every seq is
@@ -47,11 +52,22 @@ import httpx
 import numpy as np
 
 from pipeline import contract, io
+from pipeline.trigger import StaLta
 from pipeline.units import NS_PER_S
 from protocol.senders import DeliveryError, DeviceRef, Loopback, Sender, open_sender
 from protocol.wire import Frame, FrameKind
 
 SPEEDS = ("1", "max")
+UPLOADS = ("stream", "triggered")
+
+PHONE_TRIGGER = {"sta_s": 1.0, "lta_s": 10.0, "trigger_ratio": 4.0, "detrigger_ratio": 1.5}
+"""The phone's own STA/LTA (:class:`pipeline.trigger.StaLta`), the service's defaults."""
+
+POST_SHAKING_S = 10.0
+"""A triggered phone uploads until this long after its last trigger ends (CONTRACT §7)."""
+
+MAX_PRE_TRIGGER_S = 10.0
+"""The longest ring buffer CONTRACT §7 allows before a phone's trigger."""
 CONFIRM_TIMEOUT_S = 30.0
 """Over zenoh: how long to wait for the stored-seq count to grow before giving up."""
 
@@ -145,6 +161,33 @@ def noise_frame(device_id: str, time_ns: np.ndarray, acc: np.ndarray, noise_s: f
     return Frame(FrameKind.NOISE, device_id, 0, time_ns[keep], acc[keep])
 
 
+def upload_window(
+    time_ns: np.ndarray,
+    acc: np.ndarray,
+    fs_hz: float,
+    noise: Frame | None,
+    pre_trigger_s: float,
+) -> tuple[int, int] | None:
+    """``[first, last]`` stamps (ns) a phone uploading around its own trigger sends; None
+    when it never triggers.
+
+    The phone runs :data:`PHONE_TRIGGER` over its record, armed by its noise window when it
+    has one; it keeps ``pre_trigger_s`` of ring buffer before its first trigger and stops
+    :data:`POST_SHAKING_S` after its last trigger ends (a trigger still on at the end of the
+    record ends there).
+    """
+    trigger = StaLta(fs_hz=fs_hz, **PHONE_TRIGGER)
+    if noise is not None:
+        trigger.set_noise(np.mean(noise.acc_m_s2, axis=0), np.std(noise.acc_m_s2, axis=0))
+    order = np.flatnonzero(np.diff(time_ns, prepend=time_ns[0] - 1) > 0)  # increasing stamps
+    fired = trigger.process(time_ns[order], np.asarray(acc, dtype=float)[order])
+    if not fired:
+        return None
+    last_off = max(t.end_ns(int(time_ns[order[-1]])) for t in fired)
+    start = fired[0].on_ns - round(pre_trigger_s * NS_PER_S)
+    return start, last_off + round(POST_SHAKING_S * NS_PER_S)
+
+
 def chunk_frames(
     device_id: str, time_ns: np.ndarray, acc: np.ndarray, chunk_s: float, max_samples: int
 ) -> list[Frame]:
@@ -210,10 +253,13 @@ def phones_for(
     chunk_s: float,
     max_samples: int,
     *,
+    upload: str = "stream",
+    pre_trigger_s: float = 2.0,
     log=print,
 ) -> list[Phone]:
     """Every recording as a registered phone's frames: its noise window (None when its first
-    ``noise_s`` hold under 2 samples) and its chunks, stamps moved by ``shift_s`` seconds."""
+    ``noise_s`` hold under 2 samples) and its chunks, stamps moved by ``shift_s`` seconds;
+    with ``upload`` "triggered", only the chunks of its :func:`upload_window`."""
     phones = []
     for r in recordings:
         meta = r.recording.metadata
@@ -224,6 +270,14 @@ def phones_for(
         if noise.n < 2:
             log(f"{meta.device_id}: fewer than 2 samples in its first {noise_s} s; no noise sent")
             noise = None
+        if upload == "triggered":
+            window = upload_window(time_ns, acc, meta.nominal_rate_hz, noise, pre_trigger_s)
+            if window is None:
+                log(f"{meta.device_id}: never triggered; its noise window only")
+                phones.append(Phone(device, noise, []))
+                continue
+            rows = (time_ns >= window[0]) & (time_ns <= window[1])
+            time_ns, acc = time_ns[rows], acc[rows]
         chunks = chunk_frames(meta.device_id, time_ns, acc, chunk_s, max_samples)
         phones.append(Phone(device, noise, chunks))
     return phones
@@ -241,6 +295,8 @@ def replay(
     noise_s: float = 10.0,
     batch_s: float = 5.0,
     max_samples: int = 10_000,
+    upload: str = "stream",
+    pre_trigger_s: float = 2.0,
     memory: Loopback | None = None,
     clock: Callable[[], float] = time.time,
     sleep: Callable[[float], None] = time.sleep,
@@ -251,6 +307,13 @@ def replay(
         raise ReplayError(f"--speed must be one of {SPEEDS}, got {speed!r}")
     if chunk_s <= 0 or noise_s <= 0 or batch_s <= 0:
         raise ReplayError("chunk_s, noise_s and batch_s must be positive")
+    if upload not in UPLOADS:
+        raise ReplayError(f"--upload must be one of {UPLOADS}, got {upload!r}")
+    if not 0 <= pre_trigger_s <= MAX_PRE_TRIGGER_S:
+        raise ReplayError(
+            f"--pre-trigger-s must be within 0-{MAX_PRE_TRIGGER_S:g} s (CONTRACT §7), "
+            f"got {pre_trigger_s}"
+        )
     started = time.monotonic()
     building_doc, recordings, skipped = read_recordings(Path(folder))
     for line in skipped:
@@ -263,7 +326,17 @@ def replay(
     now = clock()
     shift_s = math.floor(now - (t_last if speed == "max" else t_first))
 
-    phones = phones_for(recordings, tokens, shift_s, noise_s, chunk_s, max_samples, log=log)
+    phones = phones_for(
+        recordings,
+        tokens,
+        shift_s,
+        noise_s,
+        chunk_s,
+        max_samples,
+        upload=upload,
+        pre_trigger_s=pre_trigger_s,
+        log=log,
+    )
 
     try:
         sender = open_sender(transport, api=api, zenoh_connect=[zenoh_connect], memory=memory)

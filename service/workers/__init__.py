@@ -1,6 +1,6 @@
 """Per-building workers: STA/LTA per device, coincidence, event life, assessment via the chain.
 
-- :mod:`service.workers.detector`: the per-device STA/LTA trigger;
+- the per-device STA/LTA trigger is :mod:`pipeline.trigger` (phones run the same one);
 - :mod:`service.workers.coincidence`: the building-level network trigger;
 - :mod:`service.workers.buffer`: one device's bounded stream state;
 - :mod:`service.workers.building`: one building's event state machine (time bases);

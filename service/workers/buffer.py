@@ -11,7 +11,7 @@ Memory per device is bounded, whatever the phone sends:
 - the trigger history keeps at most ``max_triggers`` triggers, and none that
   ended more than ``buffer_s`` (phone clock) before the device's newest
   stamp;
-- the detector itself is a few numbers (:class:`~service.workers.detector.StaLta`).
+- the detector itself is a few numbers (:class:`~pipeline.trigger.StaLta`).
 
 The samples themselves are not kept here: they are in the store, committed
 before the worker hears of them, and the assessment reads them from there.
@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.trigger import StaLta, Trigger, process_many
 from pipeline.units import NS_PER_S
 from protocol.wire import Frame
 from service.transport.base import DeviceInfo
-from service.workers.detector import StaLta, Trigger, process_many
 
 MAX_PENDING_CHUNKS = 64
 """Chunks the reorder buffer holds at most (on top of the sample bound)."""
@@ -183,8 +183,8 @@ class DetectionBatch:
     streams with a batch, then :meth:`run` it: each stream's held chunks, in the order
     they were released, go through its detector as one piece (the detector's result
     on a stream does not depend on where it is cut into chunks,
-    :func:`~service.workers.detector._ema`), the pieces of all streams in one
-    :func:`~service.workers.detector.process_many` call. The streams' trigger
+    :func:`~pipeline.trigger._ema`), the pieces of all streams in one
+    :func:`~pipeline.trigger.process_many` call. The streams' trigger
     histories are complete once :meth:`run` returns.
     """
 

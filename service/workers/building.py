@@ -42,13 +42,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from pipeline.trigger import StaLta
 from pipeline.units import NS_PER_S
 from protocol.wire import Frame
 from service.settings import Settings
 from service.transport.base import DeviceInfo
 from service.workers.buffer import DetectionBatch, DeviceStream
 from service.workers.coincidence import Interval, coincidences, qualifies
-from service.workers.detector import StaLta
 
 log = logging.getLogger(__name__)
 

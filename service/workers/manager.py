@@ -18,7 +18,7 @@ Data flow::
   what is queued as one burst (:meth:`Workers._handle_burst`): the noise
   windows of devices new to it in one query, and the chunks of all the
   burst's devices through their detectors together
-  (:func:`~service.workers.detector.process_many`, vectorised over devices,
+  (:func:`~pipeline.trigger.process_many`, vectorised over devices,
   the results those of one chunk at a time), then one step of every building.
 - One job thread runs assessments one after another (:class:`~service.workers.jobs.JobRunner`,
   the runner ``quaketag worker`` uses too); the chain itself runs in

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
+from pipeline import trigger as detector_module
+from pipeline.trigger import StaLta, process_many
 from protocol.wire import Frame, FrameKind
 from service.transport.base import DeviceInfo
-from service.workers import detector as detector_module
 from service.workers.buffer import MAX_PENDING_CHUNKS, DetectionBatch, DeviceStream
-from service.workers.detector import StaLta, process_many
 
 FS_HZ = 200.0
 NOISE_SD = 0.01  # m/s^2 per axis

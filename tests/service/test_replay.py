@@ -8,7 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from clients.replay import ReplayError, chunk_frames, noise_frame, replay, to_ns
+from clients.replay import (
+    POST_SHAKING_S,
+    ReplayError,
+    chunk_frames,
+    noise_frame,
+    replay,
+    to_ns,
+    upload_window,
+)
 from protocol.wire import decode_frame, decode_payload
 from service.demo import free_port
 from service.serve import Service
@@ -193,3 +201,75 @@ def test_a_calibration_beside_a_recording_goes_with_its_registration(tmp_path):
     assert "calibration" not in by_stem["b17-f0-p01"].doc
     # the data goes as the phone recorded it: the service applies the registered calibration
     np.testing.assert_array_equal(by_stem["b17-f3-p02"].recording.acc_m_s2[0], [0.01, -0.02, 9.81])
+
+
+def _shaken(rate_hz: float = 50.0, duration_s: float = 60.0, shaking_s=(30.0, 35.0)):
+    """Stamps (ns) and (n, 3) samples of a still phone shaken at 2 Hz over ``shaking_s``."""
+    t = np.arange(round(duration_s * rate_hz)) / rate_hz
+    rng = np.random.default_rng(3)
+    acc = rng.normal(0.0, 0.01, (t.size, 3)) + np.array([0.0, 0.0, 9.81])
+    on = (t >= shaking_s[0]) & (t < shaking_s[1])
+    acc[on, 0] += np.sin(2 * np.pi * 2.0 * t[on])
+    return (1_798_761_600 + t) * S, acc, t
+
+
+def test_a_triggered_phone_uploads_its_ring_buffer_to_ten_seconds_after_its_trigger():
+    time_ns, acc, t = _shaken()
+    time_ns = time_ns.astype(np.int64)
+    noise = noise_frame("p", time_ns, acc, 10.0)
+    start, end = upload_window(time_ns, acc, 50.0, noise, pre_trigger_s=2.0)
+    on_s = (start - time_ns[0]) / S + 2.0  # the phone's own trigger, s into the record
+    off_s = (end - time_ns[0]) / S - POST_SHAKING_S
+    assert 30.0 <= on_s < 30.5  # triggers within half a second of the shaking's start
+    assert 35.0 <= off_s < 45.0  # and ends once the STA's 1-s memory of it has decayed
+    # a still phone never triggers: it has nothing to upload but its noise window
+    still = acc.copy()
+    still[:, 0] = acc[0, 0] + np.random.default_rng(4).normal(0.0, 0.01, t.size)
+    assert upload_window(time_ns, still, 50.0, noise, pre_trigger_s=2.0) is None
+
+
+def test_triggered_replay_stores_the_noise_and_only_the_data_around_each_trigger(tmp_path, service):
+    folder = phone_folder(tmp_path, duration_s=60.0)
+    time_ns, acc, _ = _shaken()
+    rows = [
+        f"{ti:.6f},{a[0]:.5f},{a[1]:.5f},{a[2]:.5f}" for ti, a in zip(time_ns / S, acc, strict=True)
+    ]
+    (folder / "b17-f3-p02.csv").write_text("time_s,ax_mps2,ay_mps2,az_mps2\n" + "\n".join(rows))
+    transport = RecordingTransport(service.ingestor, time.time)
+    transport.start()
+    report = replay(
+        folder,
+        transport="memory",
+        api=service.url,
+        admin_key=ADMIN_KEY,
+        memory=transport,
+        upload="triggered",
+        pre_trigger_s=3.0,
+    )
+    kinds = [key.rsplit("/", 2)[1:] for _, key, _ in transport.log]
+    assert sum(kind == "noise" for _, kind in kinds) == 2  # both phones' noise windows
+    stamps = stored_stamps(service, "b17-f3-p02") / S - report.shift_s
+    ns = time_ns.astype(np.int64)
+    start, end = upload_window(ns, acc, 50.0, noise_frame("p", ns, acc, 10.0), 3.0)
+    # as the phone would cut it (the CSV's 5 decimals may move the trigger by a sample)
+    assert stamps[0] - start / S == pytest.approx(0.0, abs=0.05)  # 3 s before its trigger
+    assert stamps[-1] - end / S == pytest.approx(0.0, abs=0.05)  # 10 s past its end
+    assert 26.9 <= stamps[0] - 1_798_761_600 < 27.6  # it triggered on the shaking at 30 s
+    assert stored_stamps_or_none(service, "b17-f0-p01") is None  # never triggered
+
+
+def stored_stamps_or_none(svc, device_id: str):
+    engine = make_engine(svc.settings.database_url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as session:
+            return chunks_in_range(session, device_id) or None
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [({"upload": "sometimes"}, "--upload"),
+                                               ({"upload": "triggered", "pre_trigger_s": 12.0},
+                                                "pre-trigger-s")])  # fmt: skip
+def test_bad_upload_settings_are_refused(tmp_path, kwargs, match):
+    with pytest.raises(ReplayError, match=match):
+        replay(tmp_path, transport="memory", api="http://127.0.0.1:9", admin_key="k", **kwargs)

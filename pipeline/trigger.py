@@ -1,4 +1,8 @@
-"""Per-device event detection: a recursive STA/LTA trigger with a floor from the phone's noise.
+"""One phone's event trigger: a recursive STA/LTA with a floor from the phone's noise.
+
+The service runs it on every device's stream (:mod:`service.workers.buffer`), and a phone
+that uploads around its own trigger (CONTRACT §7, ``quaketag replay --upload triggered``)
+runs the same one on itself.
 
 The characteristic function of a phone is the energy of its acceleration
 about its resting mean, summed over the three axes,
