@@ -47,6 +47,7 @@ from pipeline.floors import (
     floor_coverage,
     fuse_and_bridge,
     shaking_window,
+    still_records,
 )
 from pipeline.height_filter import HeightFilter, fit_for_floors
 from pipeline.integrate import ShakingWindow
@@ -155,10 +156,13 @@ def assess(
         records, stage.columns.has_data(building.n_floors), window, cfg.drift
     )
     with clock("integrate"):
+        still = still_records(records.acc_m_s2, window)
         corner = None
         if measured.any():
-            corner = highpass_corner(records.acc_m_s2[:, measured], window, fs, cfg.integrate)
-        plan = Integration(fs, window, building.heights_m, corner, cfg.drift)
+            corner = highpass_corner(
+                records.acc_m_s2[:, measured], still[:, measured], window, fs, cfg.integrate
+            )
+        plan = Integration(fs, window, building.heights_m, corner, cfg.drift, still)
         plan = replace(plan, height=_height_filter(records.acc_m_s2, measured, plan))
         filled, restored = floor_displacements(records.acc_m_s2, measured, plan, floor_info)
     with clock("drift"):
@@ -168,7 +172,7 @@ def assess(
         shares = np.array([phones[i].outvoted_share for i in stage.members])
         band = bootstrap_band(stage.columns, shares, measured, band_plan, cfg)
         band = widen_for_corner(band, peak, records.acc_m_s2, measured, band_plan, cfg)
-        peak = peak - noise_peak_bias(idr, records.acc_m_s2, measured, plan)
+        peak = peak - noise_peak_bias(idr, measured, plan)
         band = with_model_error(band, peak, cfg.drift)
         band = with_restoration_error(band, peak, restored, limits["yellow"], cfg.drift)
         stories = provenance.stories(peak, band, drift.story_sources(filled.floor_source))
@@ -408,5 +412,11 @@ def _height_filter(
     if plan.corner_hz is None or not plan.settings.height_filter:
         return None
     return fit_for_floors(
-        floor_acc, measured, plan.window, plan.fs, plan.corner_hz, seed=plan.settings.band_seed
+        floor_acc,
+        plan.still_acc_m_s2,
+        measured,
+        plan.window,
+        plan.fs,
+        plan.corner_hz,
+        seed=plan.settings.band_seed,
     )

@@ -26,7 +26,8 @@ class Integration:
     ``corner_hz`` the high-pass corner (None: no high-pass); ``height`` step 6a's filter of
     the measured floors, when on; ``like`` the estimate's step 5b restoration, whose
     per-story choices the band's recomputations repeat (None for the estimate itself);
-    ``settings`` step 6's settings.
+    ``settings`` step 6's settings; ``still_acc_m_s2`` (m, n_floors) the floors in stillness
+    (:func:`pipeline.floors.still_records`), the noise models' data.
     """
 
     fs: float
@@ -34,6 +35,7 @@ class Integration:
     heights_m: np.ndarray
     corner_hz: float | None
     settings: DriftSettings
+    still_acc_m_s2: np.ndarray
     height: HeightFilter | None = None
     like: shear.Restored | None = None
 
@@ -106,18 +108,20 @@ def peak_story_drift(floor_acc: np.ndarray, measured: np.ndarray, plan: Integrat
 
 def highpass_corner(
     floor_acc: np.ndarray,
+    still_acc: np.ndarray,
     window: integrate.ShakingWindow,
     fs: float,
     settings: IntegrateSettings,
 ) -> float | None:
     """The building's high-pass corner (Hz) per ``integrate.highpass``: "snr", a number,
-    or None; ``floor_acc`` (n, k) the measured floors, bottom to top.
+    or None; ``floor_acc`` (n, k) the measured floors, bottom to top, ``still_acc`` (m, k)
+    the same floors in stillness.
 
     With "snr" the corner comes from the story DRIFT accelerations
     a_k - a_(k-1) of adjacent measured floors: the ground motion's long
     periods, common to all floors, cancel there, and what is left is the
     structure's response and the floors' independent noise, whose density is
-    measured in the pre-event stillness. The corner is capped at
+    measured in their stillness. The corner is capped at
     ``corner_cap_f1_fraction`` of the first-mode frequency (from the
     top-over-bottom transfer function), so that mode is never filtered.
     """
@@ -129,8 +133,7 @@ def highpass_corner(
     if floor_acc.shape[1] < 2:
         return integrate.CORNER_BOUNDS_HZ[0]
     drift_acc = np.diff(floor_acc, axis=1)
-    pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
-    psd = integrate.low_band_noise_psd(drift_acc[pre], fs)
+    psd = integrate.low_band_noise_psd(np.diff(still_acc, axis=1), fs)
     corner = integrate.snr_corner_hz(drift_acc, fs, window, psd)
     w = slice(window.start, window.end)
     f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)

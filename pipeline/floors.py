@@ -119,6 +119,13 @@ def shaking_window(
         raise NoShaking(str(exc)) from exc
 
 
+def still_records(floor_acc: np.ndarray, window: integrate.ShakingWindow) -> np.ndarray:
+    """The floors' records in the stillness before the shaking window (its pad left out):
+    what the noise models of steps 5-6 are measured on (at least 2 samples)."""
+    fs = window.fs
+    return floor_acc[: max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs))]
+
+
 def unbridged_in_window(report: bridge.BridgeReport, window: integrate.ShakingWindow) -> float:
     """Seconds of the shaking window the bridge had to fill without a velocity constraint."""
     total = 0

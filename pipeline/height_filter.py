@@ -109,6 +109,7 @@ def fit_height_filter(
 
 def fit_for_floors(
     floor_acc: np.ndarray,
+    still_acc: np.ndarray,
     measured: np.ndarray,
     window: integrate.ShakingWindow,
     fs: float,
@@ -116,7 +117,8 @@ def fit_for_floors(
     *,
     seed: int,
 ) -> HeightFilter | None:
-    """The filter of the ``measured`` floors of ``floor_acc`` (n, n_floors), fitted on their
+    """The filter of the ``measured`` floors of ``floor_acc`` (n, n_floors) (``still_acc``: the
+    same floors in stillness), fitted on their
     step-5 displacements (high-passed at ``corner_hz``, without step 5b) against noise
     draws integrated alike (:func:`pipeline.noise_draws.noise_disp_draws`, seeded by
     ``seed``); None with fewer than ``MIN_FLOORS`` measured floors (it would be the identity).
@@ -125,5 +127,5 @@ def fit_for_floors(
     if cols.size < MIN_FLOORS:
         return None
     disp = integrate.integrate_zupt(floor_acc[:, cols], fs, window, highpass_hz=corner_hz).disp_m
-    noise = noise_disp_draws(floor_acc, measured, window, fs, (corner_hz,), seed)[:, 0]
+    noise = noise_disp_draws(still_acc, measured, window, fs, (corner_hz,), seed)[:, 0]
     return fit_height_filter(disp, noise, floors=tuple(int(c) for c in cols))

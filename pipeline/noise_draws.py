@@ -19,7 +19,7 @@ hertz, so the draws are made at this rate, not the grid's (ten times cheaper at 
 
 
 def noise_disp_draws(
-    floor_acc: np.ndarray,
+    still_acc: np.ndarray,
     measured: np.ndarray,
     window: integrate.ShakingWindow,
     fs: float,
@@ -29,14 +29,13 @@ def noise_disp_draws(
     """(draws, corners, samples, measured floors): displacements of the phones' noise alone.
 
     Each of ``NOISE_DRAWS`` draws gives every measured floor white noise of the
-    density its fused record has in the pre-event stillness (the corner's own noise
+    density its fused record has in stillness (``still_acc`` (m, n_floors); the corner's own noise
     model, :func:`pipeline.displacement.highpass_corner`), over the window's length at
     ``NOISE_DRAWS_FS_HZ``, and integrates it with each of ``corners`` as the estimate
     is integrated. Seeded by ``seed`` (``drift.band_seed``).
     """
     cols = np.flatnonzero(measured)
-    pre = slice(0, max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs)))
-    psd = integrate.low_band_noise_psd(floor_acc[pre][:, cols], fs)
+    psd = integrate.low_band_noise_psd(still_acc[:, cols], fs)
     rate = min(fs, NOISE_DRAWS_FS_HZ)
     sigma = np.sqrt(psd * rate / 2.0)  # white noise of one-sided density psd at this rate
     rng = np.random.default_rng(seed)

@@ -135,7 +135,7 @@ def widen_for_corner(
         return band
     softer_corner = max(cfg.integrate.band_corner_fraction * corner, integrate.CORNER_BOUNDS_HZ[0])
     softer = peak_story_drift(floor_acc, measured, plan.with_corner(softer_corner)) - peak
-    noise = noise_only_rise(floor_acc, measured, plan, softer_corner, cfg)
+    noise = noise_only_rise(measured, plan, softer_corner, cfg)
     softer = np.where(softer > noise, softer, 0.0)
     low, high = band
     with np.errstate(invalid="ignore"):
@@ -143,7 +143,7 @@ def widen_for_corner(
 
 
 def noise_drift_draws(
-    floor_acc: np.ndarray, measured: np.ndarray, plan: Integration, corners: tuple[float, ...]
+    measured: np.ndarray, plan: Integration, corners: tuple[float, ...]
 ) -> np.ndarray:
     """(draws, corners, samples, stories): drift ratios of the phones' noise alone.
 
@@ -151,7 +151,7 @@ def noise_drift_draws(
     given), floors without data filled over height.
     """
     draws = noise_disp_draws(
-        floor_acc, measured, plan.window, plan.fs, corners, plan.settings.band_seed
+        plan.still_acc_m_s2, measured, plan.window, plan.fs, corners, plan.settings.band_seed
     )
     if plan.height is not None:
         draws = plan.height.apply(draws)
@@ -167,7 +167,6 @@ def noise_drift_draws(
 
 
 def noise_only_rise(
-    floor_acc: np.ndarray,
     measured: np.ndarray,
     plan: Integration,
     softer_corner: float,
@@ -175,14 +174,12 @@ def noise_only_rise(
 ) -> np.ndarray:
     """Per story, the ``NOISE_RISE_QUANTILE`` over noise draws (:func:`noise_drift_draws`)
     of how much the softer corner raises the peak drift ratio of noise alone."""
-    draws = noise_drift_draws(floor_acc, measured, plan, (plan.corner_hz, softer_corner))
+    draws = noise_drift_draws(measured, plan, (plan.corner_hz, softer_corner))
     peaks = np.max(np.abs(draws), axis=2)
     return np.quantile(peaks[:, 1] - peaks[:, 0], NOISE_RISE_QUANTILE, axis=0)
 
 
-def noise_peak_bias(
-    idr: np.ndarray, floor_acc: np.ndarray, measured: np.ndarray, plan: Integration
-) -> np.ndarray:
+def noise_peak_bias(idr: np.ndarray, measured: np.ndarray, plan: Integration) -> np.ndarray:
     """Per story, how far the phones' noise lifts the peak drift ratio (>= 0).
 
     A peak of |signal + noise| sits above the signal's peak on average, by a share
@@ -196,7 +193,7 @@ def noise_peak_bias(
     heights, fs = plan.heights_m, plan.fs
     if plan.corner_hz is None or not plan.settings.noise_bias_correction or measured.sum() < 2:
         return np.zeros(heights.size)
-    draws = noise_drift_draws(floor_acc, measured, plan, (plan.corner_hz,))[:, 0]
+    draws = noise_drift_draws(measured, plan, (plan.corner_hz,))[:, 0]
     at = np.minimum(np.rint(np.arange(draws.shape[1]) * fs / NOISE_DRAWS_FS_HZ), len(idr) - 1)
     estimate = idr[at.astype(int)]
     lifted = np.max(np.abs(estimate[None] + draws), axis=1).mean(axis=0)

@@ -12,6 +12,7 @@ from pipeline import consensus, drift, uncertainty
 from pipeline.chain import assess_folder
 from pipeline.config import CONFIG_VERSION, chain_config
 from pipeline.displacement import Integration, floor_displacements
+from pipeline.floors import still_records
 from pipeline.io import read_recording
 from pipeline.preprocess import slip_mask_rows
 from pipeline.tagging import contested_floors, placard
@@ -378,9 +379,8 @@ def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
     window = ShakingWindow(round(12 * fs), t.size, fs)
     measured = np.ones(4, dtype=bool)
 
-    plan = Integration(fs, window, heights, corner, cfg.drift)
-
     def widened(floor_acc):
+        plan = Integration(fs, window, heights, corner, cfg.drift, still_records(floor_acc, window))
         filled, _ = floor_displacements(floor_acc, measured, plan)
         peak = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
         zero = uncertainty.Band(np.zeros(3), np.zeros(3))
@@ -411,12 +411,11 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
     signal = np.zeros((t.size, 2))
     signal[:, 1] = np.gradient(np.gradient(roof, 1 / fs), 1 / fs)
 
-    plan = Integration(fs, window, heights, corner, cfg.drift)
-
     def peak_and_bias(acc):
+        plan = Integration(fs, window, heights, corner, cfg.drift, still_records(acc, window))
         filled, _ = floor_displacements(acc, measured, plan)
         idr = drift.story_drift_ratios(filled.disp_m, heights)
-        bias = uncertainty.noise_peak_bias(idr, acc, measured, plan)
+        bias = uncertainty.noise_peak_bias(idr, measured, plan)
         return drift.peak_abs(idr)[0], bias[0]
 
     truth, no_bias = peak_and_bias(signal)  # no noise in the stillness: no lift
@@ -430,7 +429,7 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
     assert np.mean(raw) > 0.15 * truth  # the noise lifts the peak (26 % here)
     assert abs(np.mean(corrected)) < 0.5 * np.mean(raw)  # 9 % left
     off = chain_config({"drift": {"restore_low_band": False, "noise_bias_correction": False}})
-    off_plan = Integration(fs, window, heights, corner, off.drift)
+    off_plan = Integration(fs, window, heights, corner, off.drift, still_records(noisy, window))
     filled, _ = floor_displacements(noisy, measured, off_plan)
     idr = drift.story_drift_ratios(filled.disp_m, heights)
-    assert uncertainty.noise_peak_bias(idr, noisy, measured, off_plan)[0] == 0.0
+    assert uncertainty.noise_peak_bias(idr, measured, off_plan)[0] == 0.0

@@ -105,6 +105,7 @@ def test_the_chain_filter_brings_the_story_drifts_closer_to_the_noise_free_ones(
     from dataclasses import replace
 
     from pipeline.displacement import Integration, floor_displacements
+    from pipeline.floors import still_records
     from pipeline.height_filter import fit_for_floors
     from pipeline.integrate import ShakingWindow
 
@@ -118,18 +119,19 @@ def test_the_chain_filter_brings_the_story_drifts_closer_to_the_noise_free_ones(
     window = ShakingWindow(round(12 * fs), t.size, fs)
     measured = np.ones(K, dtype=bool)
     cfg = chain_config({"drift": {"restore_low_band": False, "height_filter": True}})
-    plan = Integration(fs, window, heights, corner, cfg.drift)
+    still = still_records(noisy, window)
+    plan = Integration(fs, window, heights, corner, cfg.drift, still)
 
     def stories(acc, height=None):
         filled, _ = floor_displacements(acc, measured, replace(plan, height=height))
         return drift.story_drift_ratios(filled.disp_m, heights)
 
     reference = stories(clean)
-    height = fit_for_floors(noisy, measured, window, fs, corner, seed=cfg.drift.band_seed)
+    height = fit_for_floors(noisy, still, measured, window, fs, corner, seed=cfg.drift.band_seed)
     assert height is not None and height.floors == tuple(range(K))
     raw = np.sqrt(np.mean((stories(noisy) - reference) ** 2))
     filtered = np.sqrt(np.mean((stories(noisy, height) - reference) ** 2))
     assert filtered < 0.7 * raw
     few = measured.copy()
     few[MIN_FLOORS - 1 :] = False
-    assert fit_for_floors(noisy, few, window, fs, corner, seed=0) is None  # too few floors
+    assert fit_for_floors(noisy, still, few, window, fs, corner, seed=0) is None  # too few floors
