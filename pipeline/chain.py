@@ -46,6 +46,7 @@ from pipeline.floors import (
     floor_consensus,
     floor_coverage,
     fuse_and_bridge,
+    fused_stillness,
     shaking_window,
     still_records,
 )
@@ -153,10 +154,14 @@ def assess(
 
     window, records, fs = stage.window, stage.records, building.fs
     floor_info, measured = floor_coverage(
-        records, stage.columns.has_data(building.n_floors), window, cfg.drift
+        records, stage.columns.has_phones(building.n_floors), window, cfg.drift
     )
     with clock("integrate"):
         still = still_records(records.acc_m_s2, window)
+        if still.shape[0] < io.NOISE_MIN_S * fs:  # the records start shaking: noise windows
+            still = fused_stillness(
+                [_still_x(phones[i]) for i in stage.members], stage.columns, building.n_floors
+            )
         corner = None
         if measured.any():
             corner = highpass_corner(
@@ -212,13 +217,13 @@ def assess(
         },
     }
     if keep_records:
-        has_data = stage.columns.has_data(building.n_floors)
+        has_phones = stage.columns.has_phones(building.n_floors)
         result["records"] = {
             "starttime_s": grid_start,
             "fs_hz": fs,
             # what steps 5-6 integrated: the fusion, bridged through slip intervals
             "floor_acc_m_s2": {
-                f: records.acc_m_s2[:, f].copy() for f in range(building.n_floors) if has_data[f]
+                f: records.acc_m_s2[:, f].copy() for f in range(building.n_floors) if has_phones[f]
             },
             # step 6's floor displacements over the shaking window (spline-filled floors too)
             "disp_starttime_s": t_start,
@@ -247,7 +252,7 @@ def _denoise(p: PhoneState, cfg: ChainConfig) -> PhoneState:
         slip_input = slip.slip_input(
             prepared.denoised_m_s2,
             prepared.own.fs,
-            pre_event=p.grid.pre_event,
+            pre_event=prepared.pre_event,
             denoise=already_denoised,
         )
     except ValueError as exc:
@@ -336,6 +341,7 @@ def _align(
             noise_var=noise_var,
             offset_sd_s=np.array([p.clock.offset_sd_s for p in live]),
             outvoted=bad,
+            from_trigger=np.array([p.prepared.grid.pre_event is None for p in live]),
         )
         records = fuse_and_bridge(columns, building.n_floors, building.heights_m, cfg)
     with clock("integrate"):
@@ -402,6 +408,11 @@ def _refuse_unusable(
     with clock("fuse"):
         records = fuse_and_bridge(columns, building.n_floors, building.heights_m, cfg)
     return out, replace(stage, columns=columns, records=records)
+
+
+def _still_x(p: PhoneState) -> np.ndarray:
+    """The phone's still x samples through step 1, less their mean (m/s^2)."""
+    return p.prepared.still_denoised_m_s2[:, 0] - p.prepared.grid.pre_mean_m_s2[0]
 
 
 def _height_filter(

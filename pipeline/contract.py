@@ -21,6 +21,10 @@ CSV_HEADER = "time_s,ax_mps2,ay_mps2,az_mps2"
 BUILDING_FILE = "building.json"
 
 CALIBRATION_SUFFIX = ".calibration.json"
+
+NOISE_SUFFIX = ".noise.csv"
+"""``<stem>.noise.csv``: the phone lying still, beside a recording that may start at its trigger
+(CONTRACT §1, §7)."""
 """A phone's six-position calibration beside its pair, ``<stem>.calibration.json``: a
 quaketag extension outside contract v1 (:mod:`pipeline.io` reads it)."""
 ID_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -214,7 +218,11 @@ def validate_folder(folder: str | Path) -> ValidationReport:
         if b_report.ok:
             n_stories = len(building["story_heights_m"])
             building_id = building["building_id"]
-    csv_stems = {p.stem for p in folder.glob("*.csv")}
+    csv_stems = {p.stem for p in folder.glob("*.csv") if not p.name.endswith(NOISE_SUFFIX)}
+    for p in sorted(folder.glob(f"*{NOISE_SUFFIX}")):
+        stem = p.name[: -len(NOISE_SUFFIX)]
+        if stem not in csv_stems:
+            report.problems.append(f"{p.name} has no {stem}.csv beside it")
     sidecars = sorted(p.name for p in folder.glob(f"*{CALIBRATION_SUFFIX}"))
     json_stems = {
         p.stem for p in folder.glob("*.json") if not p.name.endswith(CALIBRATION_SUFFIX)

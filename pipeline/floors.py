@@ -9,7 +9,7 @@ coverage rule then says which floors are measured well enough to integrate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,7 +28,9 @@ class Columns:
     ``t0_s``: the grid's start, s after the building epoch; ``acc_m_s2`` (n, k) NaN where
     missing; ``usable`` (n, k) valid, sticking and not outvoted; ``sliding`` (n, k) the
     widened slip masks; ``floors`` (k,); ``noise_var`` (k,) (m/s^2)^2; ``offset_sd_s`` (k,)
-    the clocks' sd; ``outvoted`` (n, k) where the floor consensus dropped a sample.
+    the clocks' sd; ``outvoted`` (n, k) where the floor consensus dropped a sample;
+    ``from_trigger`` (k,) the phones whose records start shaking (uploads around their own
+    trigger, CONTRACT §7: their stillness came from a noise window).
     """
 
     t0_s: float
@@ -40,8 +42,18 @@ class Columns:
     noise_var: np.ndarray
     offset_sd_s: np.ndarray
     outvoted: np.ndarray
+    from_trigger: np.ndarray
 
-    def has_data(self, n_floors: int) -> np.ndarray:
+    def quiet_edges(self, n_floors: int) -> np.ndarray:
+        """(n_floors,) floors whose every phone uploads around its own trigger: before its
+        first sample and after its last the floor moved less than the phones trigger on,
+        so those edges count as quiet (:func:`quiet_outside`), not as missing."""
+        return np.array(
+            [np.any(self.floors == f) and np.all(self.from_trigger[self.floors == f])
+             for f in range(n_floors)]
+        )  # fmt: skip
+
+    def has_phones(self, n_floors: int) -> np.ndarray:
         """(n_floors,) True for floors with at least one live phone."""
         return np.array([np.any(self.floors == f) for f in range(n_floors)])
 
@@ -70,6 +82,18 @@ def floor_consensus(
     return bad
 
 
+def quiet_outside(acc: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One floor's record (n,) with the samples before its first observed one and after
+    its last set to 0 m/s^2 and counted observed (a quiet edge, :meth:`Columns.quiet_edges`)."""
+    seen = np.flatnonzero(observed)
+    if seen.size == 0:
+        return acc, observed
+    acc, observed = acc.copy(), observed.copy()
+    for edge in (slice(0, seen[0]), slice(seen[-1] + 1, None)):
+        acc[edge], observed[edge] = 0.0, True
+    return acc, observed
+
+
 def fuse_and_bridge(
     columns: Columns, n_floors: int, heights_m: np.ndarray, cfg: ChainConfig
 ) -> FloorRecords:
@@ -83,6 +107,12 @@ def fuse_and_bridge(
         n_floors,
         process_noise_m2_s4=cfg.fuse.process_noise_m2_s4,
     )
+    quiet = columns.quiet_edges(n_floors)
+    if quiet.any():
+        acc, observed = np.array(fused.acc_m_s2), np.array(fused.observed)
+        for f in np.flatnonzero(quiet):
+            acc[:, f], observed[:, f] = quiet_outside(acc[:, f], observed[:, f])
+        fused = replace(fused, acc_m_s2=acc, observed=observed)
     out = np.array(fused.acc_m_s2)
     reports = {}
     elevation = drift.floor_elevations_m(heights_m)
@@ -107,11 +137,11 @@ def shaking_window(
     columns: Columns, records: FloorRecords, n_floors: int
 ) -> integrate.ShakingWindow:
     """The shaking window of the observed fused floors; :class:`NoShaking` when none."""
-    has_data = columns.has_data(n_floors)
+    has_phones = columns.has_phones(n_floors)
     noise_sigma = float(np.sqrt(np.median(columns.noise_var)))
     try:
         return integrate.shaking_window(
-            np.where(records.fused.observed[:, has_data], records.acc_m_s2[:, has_data], 0.0),
+            np.where(records.fused.observed[:, has_phones], records.acc_m_s2[:, has_phones], 0.0),
             columns.fs,
             noise_sigma_m_s2=noise_sigma,
         )
@@ -124,6 +154,23 @@ def still_records(floor_acc: np.ndarray, window: integrate.ShakingWindow) -> np.
     what the noise models of steps 5-6 are measured on (at least 2 samples)."""
     fs = window.fs
     return floor_acc[: max(2, window.start - round(integrate.WINDOW_PAD_S[0] * fs))]
+
+
+def fused_stillness(still_x: list[np.ndarray], columns: Columns, n_floors: int) -> np.ndarray:
+    """(m, n_floors) the floors' stillness fused from their phones' own still samples
+    (``still_x``, one (m_i,) record of each column's phone, less its mean, through step 1),
+    for a building whose records start shaking (uploads from the phones' triggers): each
+    floor the inverse-variance mean of its phones (seed Eq. 5-7) over the shortest
+    record's length; floors without phones are zeros."""
+    m = min(x.size for x in still_x)
+    out = np.zeros((m, n_floors))
+    for f in range(n_floors):
+        on = np.flatnonzero(columns.floors == f)
+        if on.size:
+            w = 1.0 / columns.noise_var[on]
+            stacked = np.column_stack([np.nan_to_num(still_x[j][:m]) for j in on])
+            out[:, f] = stacked @ w / w.sum()
+    return out
 
 
 def unbridged_in_window(report: bridge.BridgeReport, window: integrate.ShakingWindow) -> float:
@@ -144,17 +191,17 @@ def covered(observed_fraction: float, unbridged_s: float, settings: DriftSetting
 
 def floor_coverage(
     records: FloorRecords,
-    has_data: np.ndarray,
+    has_phones: np.ndarray,
     window: integrate.ShakingWindow,
     settings: DriftSettings,
 ) -> tuple[list[dict], np.ndarray]:
     """Per floor, whether it is measured well enough to integrate and why not: the
     floors' provenance entries and the (n_floors,) mask of measured floors."""
-    info, measured = [], np.zeros(has_data.size, dtype=bool)
+    info, measured = [], np.zeros(has_phones.size, dtype=bool)
     w = slice(window.start, window.end)
-    for f in range(has_data.size):
+    for f in range(has_phones.size):
         entry: dict = {"floor": f}
-        if not has_data[f]:
+        if not has_phones[f]:
             entry["status"] = "no phones"
         else:
             observed = float(records.fused.observed[w, f].mean())

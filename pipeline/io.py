@@ -229,6 +229,42 @@ def read_building(path: str | Path) -> Building:
 # --------------------------------------------------------------------------
 
 
+NOISE_MIN_S = 9.0
+"""The shortest noise window used: the chain measures a stream's own stillness over 9 s
+(``pre_event`` 0.5-9.5 s); CONTRACT §1 asks phones for 10 s."""
+
+NOISE_MAX_AGE_S = 24 * 3600.0
+"""A noise window stands for the stillness of a recording that starts within this after it."""
+
+
+@dataclass(frozen=True)
+class NoiseRecording:
+    """The phone lying still as it lies in its recording (CONTRACT §1): ``time_s`` (n,) its
+    own stamps, UNIX s, and ``acc_m_s2`` (n, 3) its axes, gravity included; read-only.
+    ``source`` says where it came from (a file, the service's stored window)."""
+
+    time_s: np.ndarray
+    acc_m_s2: np.ndarray
+    source: str
+
+
+def noise_problem(noise: NoiseRecording, recording_time_s: np.ndarray) -> str | None:
+    """Why ``noise`` cannot stand for the stillness of the recording stamped
+    ``recording_time_s``, or None: shorter than :data:`NOISE_MIN_S`, ending after the
+    recording does, or taken more than :data:`NOISE_MAX_AGE_S` before it starts."""
+    span = float(noise.time_s[-1] - noise.time_s[0])
+    if span < NOISE_MIN_S:
+        return f"its noise window spans {span:.1f} s, under {NOISE_MIN_S:g} s"
+    first, last = float(np.min(recording_time_s)), float(np.max(recording_time_s))
+    if float(noise.time_s[-1]) > last:
+        return "its noise window ends after its recording"
+    if first - float(noise.time_s[0]) > NOISE_MAX_AGE_S:
+        return (
+            f"its noise window is more than {NOISE_MAX_AGE_S / 3600:g} h older than its recording"
+        )
+    return None
+
+
 @dataclass(frozen=True)
 class PhoneRecording:
     """One phone's recording as written, plus its metadata.
@@ -250,6 +286,9 @@ class PhoneRecording:
     calibration_source: str | None = None
     """Where the calibration applied to ``acc_m_s2`` came from, if any: the sidecar's file
     name (module docstring) or the service's device registration."""
+    noise: NoiseRecording | None = None
+    """The phone's noise window, when one came with the recording (:func:`noise_problem`
+    passed); the chain takes its stillness from it where the recording starts shaking."""
 
     @property
     def device_id(self) -> str:
@@ -449,14 +488,20 @@ class FolderReading:
 def with_calibration(recording: PhoneRecording, doc: object, source: str) -> PhoneRecording:
     """``recording`` with the calibration document ``doc`` (parsed JSON, as ``quaketag
     calibrate`` writes it) applied, seed Eq. 3-12 per axis; ``source`` names where it came
-    from. ValueError naming ``source`` when ``doc`` is not a calibration document."""
+    from (its noise window, when it has one, is calibrated too). ValueError naming ``source``
+    when ``doc`` is not a calibration document."""
     try:
         calibration = Calibration.from_dict(doc)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
     acc = calibration.apply(recording.acc_m_s2)
     acc.setflags(write=False)
-    return replace(recording, acc_m_s2=acc, calibration_source=source)
+    noise = recording.noise
+    if noise is not None:
+        still = calibration.apply(noise.acc_m_s2)
+        still.setflags(write=False)
+        noise = replace(noise, acc_m_s2=still)
+    return replace(recording, acc_m_s2=acc, calibration_source=source, noise=noise)
 
 
 def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
@@ -466,6 +511,20 @@ def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
     """
     path = Path(path)
     return with_calibration(recording, _read_json(path), path.name)
+
+
+def _with_noise_file(recording: PhoneRecording, path: Path, json_path: Path) -> PhoneRecording:
+    """``recording`` with the noise window of ``path``, or with a warning saying why the
+    window was refused."""
+    try:
+        still = read_recording(path, json_path)
+    except ValueError as exc:
+        return replace(recording, warnings=(*recording.warnings, f"{path.name} refused: {exc}"))
+    noise = NoiseRecording(still.time_s, still.acc_m_s2, path.name)
+    problem = noise_problem(noise, recording.time_s)
+    if problem is not None:
+        return replace(recording, warnings=(*recording.warnings, f"{path.name} refused: {problem}"))
+    return replace(recording, noise=noise)
 
 
 def read_folder(folder: str | Path) -> FolderReading:
@@ -486,7 +545,11 @@ def read_folder(folder: str | Path) -> FolderReading:
     building = read_building(building_path)
 
     building_stem = Path(contract.BUILDING_FILE).stem
-    csv_stems = {p.stem for p in folder.glob("*.csv") if p.is_file()}
+    csv_stems = {
+        p.stem
+        for p in folder.glob("*.csv")
+        if p.is_file() and not p.name.endswith(contract.NOISE_SUFFIX)
+    }
     json_stems = {
         p.stem
         for p in folder.glob("*.json")
@@ -518,8 +581,11 @@ def read_folder(folder: str | Path) -> FolderReading:
             recording = read_recording(
                 folder / f"{stem}.csv", folder / f"{stem}.json", building=building
             )
+            noise_csv = folder / f"{stem}{contract.NOISE_SUFFIX}"
+            if noise_csv.is_file():
+                recording = _with_noise_file(recording, noise_csv, folder / f"{stem}.json")
             calibration = folder / f"{stem}{contract.CALIBRATION_SUFFIX}"
-            if calibration.is_file():
+            if calibration.is_file():  # the recording and its noise window alike
                 recording = calibrated(recording, calibration)
         except ValueError as exc:
             failures.append((stem, str(exc)))

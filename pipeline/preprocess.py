@@ -27,16 +27,21 @@ class OwnGrid:
     """One phone's record on its own clock, before denoising.
 
     ``own``: the gap-aware uniform record (t in s after the caller's epoch, on a grid of the
-    caller's rate aligned to multiples of its period); ``pre_event``: the slice of ``own``
-    where the noise is measured (CONTRACT §1's stillness); ``pre_mean_m_s2`` and
-    ``noise_sigma_m_s2`` (3,): its mean and sd there; ``stamp_notes``: what the stamp
-    cleaning did; ``kept_rows`` / ``kept_time_s``: the input rows it kept and their times
-    after the epoch; ``row_time_s``: every input row's time after the epoch, as cleaned.
+    caller's rate aligned to multiples of its period); ``still_m_s2`` (m, 3): the phone
+    lying still (CONTRACT §1) on the same grid rate, either ``own``'s first seconds
+    (``pre_event``, its slice of ``own``) or, where the record starts shaking (a phone that
+    uploads around its trigger, CONTRACT §7), its noise window (``pre_event`` None;
+    ``still_source`` names which); ``pre_mean_m_s2`` and ``noise_sigma_m_s2`` (3,): their
+    mean and sd; ``stamp_notes``: what the stamp cleaning did; ``kept_rows`` /
+    ``kept_time_s``: the input rows it kept and their times after the epoch;
+    ``row_time_s``: every input row's time after the epoch, as cleaned.
     """
 
     recording: io.PhoneRecording
     own: resample.UniformRecord
-    pre_event: slice
+    pre_event: slice | None
+    still_m_s2: np.ndarray
+    still_source: str
     pre_mean_m_s2: np.ndarray
     noise_sigma_m_s2: np.ndarray
     stamp_notes: tuple[str, ...]
@@ -52,10 +57,25 @@ class PreparedPhone:
 
     grid: OwnGrid
     denoised_m_s2: np.ndarray
+    still_denoised_m_s2: np.ndarray
+    """(m, 3) the still samples through step 1 alike."""
 
     @property
     def own(self) -> resample.UniformRecord:
         return self.grid.own
+
+    @property
+    def pre_event(self) -> slice | np.ndarray:
+        """What a slip method takes as the pre-event window: the slice of the record, or
+        the noise window's denoised means (x, y) when the stillness came from it."""
+        if self.grid.pre_event is not None:
+            return self.grid.pre_event
+        return np.nanmean(self.still_denoised_m_s2[:, :2], axis=0)
+
+
+STILL_SIGMA_RATIO = 3.0
+"""A record's first seconds stand for its stillness unless an axis's sd there exceeds its
+noise window's by this factor: the record then starts shaking (an upload from its trigger)."""
 
 
 def pre_event_slice(own: resample.UniformRecord, cfg: ChainConfig) -> slice:
@@ -72,9 +92,12 @@ def own_grid(
     Times are s after ``epoch_s`` (UNIX s; None: the first kept stamp).
 
     Gaps are judged in the phone's own periods whatever the grid rate
-    (``stamps.max_gap_periods``). Raises :class:`PhoneRejected` for stamps that cannot be
-    cleaned, a pre-event window without stillness (under 80 % of it holds data) and a
-    stuck sensor (an axis constant through it).
+    (``stamps.max_gap_periods``). The stillness is the record's first seconds
+    (``pre_event``) unless the recording's noise window shows them shaking
+    (:data:`STILL_SIGMA_RATIO`), or holds them too sparsely; then the noise window,
+    resampled alike. Raises :class:`PhoneRejected` for stamps that cannot be cleaned, no
+    stillness either way (under 80 % of the window holds data) and a stuck sensor (an
+    axis constant through it).
     """
     nominal = recording.metadata.nominal_rate_hz
     try:
@@ -90,16 +113,28 @@ def own_grid(
         raise PhoneRejected(f"bad timestamps: {exc}") from exc
     pre = pre_event_slice(own, cfg)
     window = own.acc_m_s2[pre]
-    if window.shape[0] < 2 or np.mean(own.valid[pre]) < 0.8:
+    stream_still = window.shape[0] >= 2 and np.mean(own.valid[pre]) >= 0.8
+    noise = _noise_grid(recording.noise, nominal, fs_hz, gap)
+    if noise is not None and stream_still:
+        stream_still = bool(
+            np.all(np.nanstd(window, axis=0) <= STILL_SIGMA_RATIO * np.nanstd(noise, axis=0))
+        )
+    if stream_still:
+        still, source = window, "record"
+    elif noise is not None:
+        still, source, pre = noise, recording.noise.source, None
+    else:
         raise PhoneRejected("no pre-event stillness to measure noise")
-    sigma = np.nanstd(window, axis=0)
+    sigma = np.nanstd(still, axis=0)
     if not np.all(sigma > 0):
         raise PhoneRejected("pre-event record is constant (sensor stuck)")
     return OwnGrid(
         recording=recording,
         own=own,
         pre_event=pre,
-        pre_mean_m_s2=np.nanmean(window, axis=0),
+        still_m_s2=still,
+        still_source=source,
+        pre_mean_m_s2=np.nanmean(still, axis=0),
         noise_sigma_m_s2=sigma,
         stamp_notes=tuple(clean.notes),
         kept_rows=np.asarray(clean.kept),
@@ -108,10 +143,38 @@ def own_grid(
     )
 
 
+def _noise_grid(
+    noise: io.NoiseRecording | None, nominal_hz: float, fs_hz: float, gap: float
+) -> np.ndarray | None:
+    """A noise window resampled at ``fs_hz`` on its own clock, (m, 3), its gaps left out;
+    None without a window, or one whose stamps cannot be cleaned."""
+    if noise is None:
+        return None
+    try:
+        clean = resample.clean_stamps(noise.time_s, nominal_hz)
+        t = clean.time_s - clean.time_s[0]
+        grid = resample.resample_uniform(
+            t, np.asarray(noise.acc_m_s2)[clean.kept], fs_hz, t0_s=0.0, max_gap_periods=gap
+        )
+    except ValueError:
+        return None
+    still = grid.acc_m_s2[grid.valid]
+    return still if still.shape[0] >= 2 else None
+
+
 def denoise_phone(grid: OwnGrid, cfg: ChainConfig) -> PreparedPhone:
-    """Step 1 (seed §3.3.2) on x and y with the phone's own pre-event noise."""
+    """Step 1 (seed §3.3.2) on x and y with the phone's own noise; its still samples too."""
+    acc = _denoised(grid.own.acc_m_s2, grid, cfg)
+    if grid.pre_event is not None:
+        still = acc[grid.pre_event]
+    else:
+        still = _denoised(grid.still_m_s2, grid, cfg)
+    return PreparedPhone(grid=grid, denoised_m_s2=acc, still_denoised_m_s2=still)
+
+
+def _denoised(acc_m_s2: np.ndarray, grid: OwnGrid, cfg: ChainConfig) -> np.ndarray:
     settings = cfg.denoise
-    acc = np.array(grid.own.acc_m_s2)
+    acc = np.array(acc_m_s2)
     for axis in (0, 1):
         acc[:, axis] = denoise_modwpt(
             acc[:, axis],
@@ -120,7 +183,7 @@ def denoise_phone(grid: OwnGrid, cfg: ChainConfig) -> PreparedPhone:
             level=settings.level,
             noise_sigma_m_s2=float(grid.noise_sigma_m_s2[axis]),
         )
-    return PreparedPhone(grid=grid, denoised_m_s2=acc)
+    return acc
 
 
 def prepare_phone(
@@ -163,7 +226,7 @@ def slip_mask_rows(
         phone.denoised_m_s2,
         phone.own.fs,
         method=method,
-        pre_event=phone.grid.pre_event,
+        pre_event=phone.pre_event,
         denoise=already_denoised,
         **params,
     )

@@ -106,6 +106,8 @@ def phone(p: PhoneState) -> dict:
         }
     if p.grid is not None:
         entry["noise_rms_m_s2"] = [round(float(s), 5) for s in p.grid.noise_sigma_m_s2]
+        if p.grid.pre_event is None:  # its record starts shaking: an upload from its trigger
+            entry["stillness_from"] = p.grid.still_source
     optional = {
         "sync": clock.note,
         "sync_reanchored_s": clock.reanchored_s,

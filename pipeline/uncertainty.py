@@ -18,7 +18,7 @@ from scipy import stats
 from pipeline import arrays, bridge, drift, integrate, shear
 from pipeline.config import ChainConfig, DriftSettings
 from pipeline.displacement import Integration, peak_story_drift
-from pipeline.floors import Columns, covered, unbridged_in_window
+from pipeline.floors import Columns, covered, quiet_outside, unbridged_in_window
 from pipeline.noise_draws import NOISE_DRAWS_FS_HZ, noise_disp_draws
 
 NOISE_RISE_QUANTILE = 0.95
@@ -68,6 +68,7 @@ def bootstrap_band(
         members = np.flatnonzero(columns.floors == f)
         leaned_on = members[outvoted_share[members] <= params.max_outvoted_fraction]
         kept[f] = leaned_on if leaned_on.size else members
+    quiet = columns.quiet_edges(heights.size + 1)
     peaks = np.full((n_rep, heights.size), np.nan)
     for b in range(n_rep):
         floor_acc = np.zeros((acc.shape[0], heights.size + 1))
@@ -92,6 +93,8 @@ def bootstrap_band(
             mean = np.where(
                 observed, (wts * np.nan_to_num(a)).sum(axis=1) / np.maximum(total, 1e-300), 0.0
             )
+            if quiet[f]:
+                mean, observed = quiet_outside(mean, observed)
             floor_acc[:, f], report = bridge.bridge_floor(
                 mean, observed, a, u, fs, max_bridge_s=cfg.bridge.max_bridge_s
             )

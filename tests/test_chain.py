@@ -215,6 +215,60 @@ def test_the_seeds_mdtw_sync_runs_the_chain_end_to_end(full_folder, full):
         assert theirs["peak_idr"] == pytest.approx(ours["peak_idr"], rel=0.1)
 
 
+def _as_triggered(folder, out, pre_trigger_s=2.0):
+    """A copy of ``folder`` as phones uploading around their trigger would leave it: each
+    recording from ``pre_trigger_s`` before the shaking (30 s in), its first 10 s beside it
+    as ``<stem>.noise.csv`` (CONTRACT §1, §7)."""
+    import shutil
+
+    from pipeline.contract import NOISE_SUFFIX
+
+    shutil.copytree(folder, out)
+    for csv in sorted(out.glob("*.csv")):
+        head, *rows = csv.read_text().splitlines()
+        t = np.array([float(r.split(",", 1)[0]) for r in rows])
+        noise = [r for r, ti in zip(rows, t, strict=True) if ti < t.min() + 10.0]
+        kept = [r for r, ti in zip(rows, t, strict=True) if ti >= t.min() + 30.0 - pre_trigger_s]
+        (out / f"{csv.stem}{NOISE_SUFFIX}").write_text("\n".join([head, *noise]) + "\n")
+        csv.write_text("\n".join([head, *kept]) + "\n")
+    return out
+
+
+def test_phones_uploading_from_their_trigger_are_assessed_from_their_noise_windows(
+    tmp_path, full_folder, full
+):
+    folder, _ = full_folder
+    streamed, _ = full
+    triggered = assess_folder(_as_triggered(folder, tmp_path / "triggered"))
+    phones = triggered["provenance"]["phones"]
+    assert all(p["used"] and p["stillness_from"].endswith(".noise.csv") for p in phones)
+    assert triggered["tag"] == streamed["tag"]
+    for ours, theirs in zip(streamed["stories"], triggered["stories"], strict=True):
+        assert theirs["peak_idr"] == pytest.approx(ours["peak_idr"], rel=0.02)
+    # without their noise windows the same records hold no stillness to measure
+    for noise in (tmp_path / "triggered").glob("*.noise.csv"):
+        noise.unlink()
+    blind = assess_folder(tmp_path / "triggered")  # it takes the shaking for the noise
+    assert blind["stories"] != triggered["stories"]
+
+
+def test_a_still_record_keeps_its_own_stillness_beside_a_noise_window(tmp_path, full_folder, full):
+    import shutil
+
+    from pipeline.contract import NOISE_SUFFIX
+
+    folder, _ = full_folder
+    streamed, _ = full
+    copy = tmp_path / "with-noise"
+    shutil.copytree(folder, copy)
+    for csv in sorted(copy.glob("*.csv")):
+        head, *rows = csv.read_text().splitlines()
+        (copy / f"{csv.stem}{NOISE_SUFFIX}").write_text("\n".join([head, *rows[:2100]]) + "\n")
+    result = assess_folder(copy)
+    assert all("stillness_from" not in p for p in result["provenance"]["phones"])
+    assert result["stories"] == streamed["stories"]
+
+
 def test_config_overrides_are_checked():
     assert chain_config({"fuse": {"process_noise_m2_s4": 0.1}}).fuse.process_noise_m2_s4 == 0.1
     with pytest.raises(ValueError, match="unknown chain step"):

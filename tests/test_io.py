@@ -288,3 +288,44 @@ def test_a_bad_calibration_rejects_its_phone_and_names_the_file(tmp_path, conten
     assert [r.device_id for r in reading.recordings] == ["b17-f0-p01"]
     ((stem, reason),) = reading.failures
     assert stem == "b17-f1-p01" and "b17-f1-p01.calibration.json" in reason and needle in reason
+
+
+def _still_rows(t0, seconds, rate_hz=100.0):
+    n = round(seconds * rate_hz)
+    return [f"{t0 + k / rate_hz:.6f},0.01,-0.02,9.81" for k in range(n)]
+
+
+@pytest.mark.parametrize(
+    ("noise_t0", "seconds", "accepted", "why"),
+    [
+        (EPOCH - 3600.0, 10.0, True, None),  # an hour before the recording
+        (EPOCH - 60.0, 5.0, False, "spans 5.0 s"),  # too short to measure the noise on
+        (EPOCH + 5.0, 10.0, False, "ends after its recording"),  # not from before it
+        (EPOCH - 2 * 86_400.0, 10.0, False, "older than its recording"),
+    ],
+)
+def test_a_noise_window_beside_a_recording_is_read_or_refused_with_a_reason(
+    tmp_path, noise_t0, seconds, accepted, why
+):
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    write_pair(tmp_path, "b17-f1-p01", contract.CSV_HEADER, _still_rows(EPOCH, 12.0))
+    noise = tmp_path / f"b17-f1-p01{contract.NOISE_SUFFIX}"
+    noise.write_text(contract.CSV_HEADER + "\n" + "\n".join(_still_rows(noise_t0, seconds)) + "\n")
+    reading = read_folder(tmp_path)
+    assert reading.failures == ()  # the recording is read either way
+    (recording,) = reading.recordings
+    if accepted:
+        assert recording.noise.source == noise.name and recording.noise.time_s[0] == noise_t0
+    else:
+        assert recording.noise is None
+        assert any(why in w and noise.name in w for w in recording.warnings)
+
+
+def test_a_noise_window_without_its_recording_is_a_validation_problem(tmp_path):
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    write_pair(tmp_path, "b17-f1-p01", contract.CSV_HEADER, _still_rows(EPOCH, 12.0))
+    stray = tmp_path / f"b17-f1-p09{contract.NOISE_SUFFIX}"
+    stray.write_text(contract.CSV_HEADER + "\n" + "\n".join(_still_rows(EPOCH - 60, 10.0)) + "\n")
+    report = contract.validate_folder(tmp_path)
+    assert any(stray.name in p and "no b17-f1-p09.csv" in p for p in report.problems)
+    assert [r.device_id for r in read_folder(tmp_path).recordings] == ["b17-f1-p01"]

@@ -129,7 +129,7 @@ def iter_labelled_folder(folder: str | Path) -> Iterator[LabelledPhone]:
             )
         rec = prepare_phone(recording)
         fs = rec.own.fs
-        pre = rec.grid.pre_event
+        pre = rec.pre_event
         horizontal = slip.horizontal_acceleration(rec.denoised_m_s2, fs, pre_event=pre)
         magnitude = slip.denoised_magnitude(horizontal, fs, denoise=already_denoised)
         yield LabelledPhone(

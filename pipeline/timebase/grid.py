@@ -73,4 +73,5 @@ def to_building_grid(
     dilation = max(0, round(cfg.slip.fusion_dilation_s * fs))
     mask = slip_mask if dilation == 0 else binary_dilation(slip_mask, iterations=dilation)
     sliding = mask[np.rint(pos).astype(int)] & inside
-    return GridColumn(acc, valid, sliding, float(np.nanvar(x[phone.grid.pre_event])))
+    still_x = phone.still_denoised_m_s2[:, 0] - phone.grid.pre_mean_m_s2[0]
+    return GridColumn(acc, valid, sliding, float(np.nanvar(still_x)))

@@ -54,10 +54,10 @@ def modal_retime(
         return Retiming({"applied": False, "reason": "off (sync.modal)"})
     fs = columns.fs
     w = slice(window.start, window.end)
-    has_data = columns.has_data(n_floors)
+    has_phones = columns.has_phones(n_floors)
     observed = records.fused.observed[w].mean(axis=0)
     least = params.modal_min_observed_fraction
-    good = [f for f in range(n_floors) if has_data[f] and observed[f] >= least]
+    good = [f for f in range(n_floors) if has_phones[f] and observed[f] >= least]
     if 0 not in good or len(good) < 3:
         return Retiming(
             {

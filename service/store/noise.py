@@ -70,6 +70,17 @@ def latest_noise_profile(session: Session, device_id: str) -> NoiseProfile | Non
     ).first()
 
 
+def noise_before(session: Session, device_id: str, until_ns: int) -> NoiseProfile | None:
+    """The device's noise window that ends last at or before ``until_ns`` (its own stamps),
+    or ``None``: what stands for the stillness of its data up to then (CONTRACT §7)."""
+    return session.scalars(
+        select(NoiseProfile)
+        .where(NoiseProfile.device_id == device_id, NoiseProfile.t_last_ns <= until_ns)
+        .order_by(NoiseProfile.t_last_ns.desc(), NoiseProfile.id.desc())
+        .limit(1)
+    ).first()
+
+
 NoiseStats = tuple[tuple[float, float, float], tuple[float, float, float]]
 """A noise window's per-axis ``(mean, std)`` (m/s^2), what the detector takes."""
 

@@ -6,7 +6,10 @@ the building's CONTRACT §2 document, and per registered device its CONTRACT §1
 metadata and the samples of its stored chunks in seq order (the phone's write
 order, repeated or backwards stamps kept, CONTRACT §1) whose stamps lie in
 the window, calibrated when its registration carried a ``calibration`` (as a
-``<stem>.calibration.json`` beside a folder's pair is). Recordings are sorted
+``<stem>.calibration.json`` beside a folder's pair is), with the latest noise window it
+sent that ends by its last sample (as a ``<stem>.noise.csv`` beside a pair: the chain
+takes the phone's stillness from it where its data start shaking, CONTRACT §7). Recordings
+are sorted
 by device id, as ``read_folder`` sorts by stem. A device without data in the
 window is a failure entry, as an unreadable file is.
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -37,6 +41,7 @@ from protocol.wire import decode_payload
 from service.store.buildings import get_building
 from service.store.chunks import chunks_in_range
 from service.store.devices import devices_of_building
+from service.store.noise import noise_before
 
 
 def load_reading(
@@ -81,7 +86,9 @@ def load_reading(
         acc_m_s2 = np.concatenate(samples).astype(np.float64)
         time_s.setflags(write=False)
         acc_m_s2.setflags(write=False)
-        recording = io.PhoneRecording(metadata, time_s, acc_m_s2, "contract")
+        recording = _with_stored_noise(
+            session, io.PhoneRecording(metadata, time_s, acc_m_s2, "contract"), time_ns[-1]
+        )
         if device.doc.get("calibration") is not None:
             try:  # checked at registration; a row written otherwise fails here, by name
                 recording = io.with_calibration(
@@ -94,6 +101,25 @@ def load_reading(
         recordings.append(recording)
     recordings.sort(key=lambda r: r.device_id)
     return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)), failed_metadata)
+
+
+def _with_stored_noise(
+    session: Session, recording: io.PhoneRecording, until_ns: int
+) -> io.PhoneRecording:
+    """``recording`` with the device's latest stored noise window that ends by ``until_ns``,
+    where it can stand for the recording's stillness (:func:`pipeline.io.noise_problem`)."""
+    profile = noise_before(session, recording.device_id, int(until_ns))
+    if profile is None:
+        return recording
+    time_ns, acc = decode_payload(profile.payload, profile.n_samples)
+    time_s = time_ns.astype(np.float64) / NS_PER_S
+    still = acc.astype(np.float64)
+    time_s.setflags(write=False)
+    still.setflags(write=False)
+    noise = io.NoiseRecording(time_s, still, f"stored noise window {profile.id}")
+    if io.noise_problem(noise, recording.time_s) is not None:
+        return recording
+    return replace(recording, noise=noise)
 
 
 def devices_on_probation(
