@@ -437,3 +437,25 @@ def test_building_from_json_rejects_bad_values(change, word):
         del doc["story_heights_m"]
     with pytest.raises(ValueError, match=word):
         building_from_json(doc)
+
+
+def test_the_y_frame_has_its_own_period():
+    x_frame = building_from_json(CONTRACT_EXAMPLE)
+    y_frame = building_from_json(CONTRACT_EXAMPLE, axis="y")
+    ratio = modal_periods(y_frame)[0] / modal_periods(x_frame)[0]
+    assert ratio == pytest.approx(building_module.PERIOD_RATIO_Y, rel=1e-9)
+    assert y_frame.floor_mass_kg == x_frame.floor_mass_kg
+    # Same strength (the ELF shears of a longer period), softer: the y frame yields later.
+    assert np.all(y_frame.yield_drift_ratio > x_frame.yield_drift_ratio)
+    given = building_from_json(dict(CONTRACT_EXAMPLE, first_period_y_s=1.9), axis="y")
+    assert modal_periods(given)[0] == pytest.approx(1.9, rel=1e-9)
+    # The x frame never reads the y key.
+    assert building_from_json(dict(CONTRACT_EXAMPLE, first_period_y_s=1.9)) == x_frame
+
+
+@pytest.mark.parametrize("value", [-1.0, 0.0, 25.0, "1.2", True])
+def test_the_y_frame_rejects_a_bad_period(value):
+    with pytest.raises(ValueError, match="first_period_y_s"):
+        building_from_json(dict(CONTRACT_EXAMPLE, first_period_y_s=value), axis="y")
+    with pytest.raises(ValueError, match="axis"):
+        building_from_json(CONTRACT_EXAMPLE, axis="z")

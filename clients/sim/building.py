@@ -56,6 +56,10 @@ contract's ``story_heights_m``):
   ignored.
 - ``hardening_ratio``: post-yield over initial stiffness, 0 <= b < 1.
 - ``damping_ratio``: Rayleigh damping ratio at the anchor modes, 0 <= zeta < 1.
+- ``first_period_y_s``: target first-mode period of the building's y frame, s (> 0); default
+  ``PERIOD_RATIO_Y`` (1.15) times the x frame's. Read only by ``building_from_json(doc,
+  axis="y")``, the second of the two uncoupled shear buildings the scenario generator runs
+  for two horizontal components; every other key is shared by both frames.
 
 Time integration is Newmark's constant average acceleration (gamma = 1/2, beta = 1/4,
 unconditionally stable) with Newton iterations; a step that does not converge is retried
@@ -90,6 +94,7 @@ __all__ = [
     "DEFAULT_DAMPING_RATIO",
     "DEFAULT_FLOOR_MASS_KG",
     "DEFAULT_HARDENING_RATIO",
+    "PERIOD_RATIO_Y",
     "BuildingResponse",
     "ShearBuilding",
     "approximate_period_s",
@@ -115,6 +120,10 @@ DEFAULT_HARDENING_RATIO = 0.02
 
 DEFAULT_DAMPING_RATIO = 0.05
 """Default Rayleigh damping ratio at the anchor modes."""
+
+PERIOD_RATIO_Y = 1.15
+"""Default first period of the y frame over the x frame's: a building's two frames differ (bay
+counts, spans), and equal periods would make the two directions respond alike."""
 
 ASCE7_CT_STEEL_MOMENT_FRAME = 0.0724
 """ASCE 7-16 Table 12.8-2 coefficient Ct of steel moment frames, for hn in metres."""
@@ -428,17 +437,35 @@ _JSON_KEYS = (
 )
 
 
-def building_from_json(doc: Mapping[str, object]) -> ShearBuilding:
+def building_from_json(doc: Mapping[str, object], *, axis: str = "x") -> ShearBuilding:
     """Build the shear building of a ``building.json`` document (CONTRACT.md §2).
 
     Reads ``story_heights_m`` and the optional keys listed in the module docstring;
     other keys (``building_id``, ``name``, ``structure_type``, ``location``, ...) are
-    not used here and are ignored.
+    not used here and are ignored. ``axis="y"`` builds the y frame: the same building
+    tuned to ``first_period_y_s`` (default ``PERIOD_RATIO_Y`` times the x frame's period).
 
     Raises:
         ValueError: when ``story_heights_m`` is missing or a key holds a bad value, with
             a sentence naming the key and the value.
     """
+    if axis not in ("x", "y"):
+        raise ValueError(f"axis must be 'x' or 'y', got {axis!r}.")
+    heights, kwargs = _json_kwargs(doc)
+    if axis == "y":
+        period_y = doc.get("first_period_y_s")
+        if period_y is None:
+            kwargs["first_period_s"] = PERIOD_RATIO_Y * building_from_json(doc).first_period_s
+        else:
+            kwargs["first_period_s"] = _json_period(period_y, "first_period_y_s")
+    try:
+        return shear_building(heights, **kwargs)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ValueError(f"Bad building document: {exc}") from exc
+
+
+def _json_kwargs(doc: Mapping[str, object]) -> tuple[list[float], dict[str, object]]:
+    """Story heights and the ``shear_building`` keyword arguments of a building document."""
     if not isinstance(doc, Mapping):
         raise ValueError(f"A building document must be a JSON object, got {type(doc).__name__}.")
     if "story_heights_m" not in doc:
@@ -478,10 +505,15 @@ def building_from_json(doc: Mapping[str, object]) -> ShearBuilding:
     period = kwargs.get("first_period_s")
     if isinstance(period, int | float) and period > 20.0:
         raise ValueError(f"'first_period_s' must be at most 20 s for a building, got {period!r}.")
-    try:
-        return shear_building([float(h) for h in heights], **kwargs)  # type: ignore[arg-type]
-    except ValueError as exc:
-        raise ValueError(f"Bad building document: {exc}") from exc
+    return [float(h) for h in heights], kwargs
+
+
+def _json_period(value: object, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"'{key}' must be a number, got {value!r}.")
+    if not (math.isfinite(value) and 0.0 < value <= 20.0):
+        raise ValueError(f"'{key}' must be in (0, 20] s for a building, got {value!r}.")
+    return float(value)
 
 
 # ---------------------------------------------------------------------------------------
