@@ -227,6 +227,53 @@ def test_rectangular_pulse_matches_coulomb_closed_form(model):
     assert np.max(np.abs(v[stopped + 50 :])) < 1e-3
 
 
+def _rotation(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s], [s, c]])
+
+
+# The two tests below are for SSDFM, the scenario generator's model: the seed's LuGre applies
+# its Stribeck curve per component (Eq. 2-8), so it is not exactly isotropic.
+
+
+def test_constant_force_of_known_direction_slides_the_block_along_it():
+    # Base acceleration a along 30 deg, |a| > mu_s g, for 1 s: in the base's frame a constant
+    # force -m a, so the block slides straight along -a with relative acceleration
+    # (|a| - mu_k g), then decelerates at mu_k g and stops (rigid Coulomb, closed form).
+    amp, width, start, direction = 6.0, 1.0, 0.1, 30.0
+    unit = _rotation(direction)[:, 0]
+    acc = pulse(amp, width, 3.0, start)[:, None] * unit
+    r = simulate_ssdfm(acc, FS, CONTACT)
+    along = -(r.vel_rel_m_s @ unit)  # speed along -a
+    across = r.vel_rel_m_s @ np.array([-unit[1], unit[0]])
+    pushing = (r.t_s > start + 0.02) & (r.t_s < start + width)
+    slope = np.polyfit(r.t_s[pushing], along[pushing], 1)[0]
+    assert slope == pytest.approx(amp - CONTACT.mu_k * G, rel=1e-3)
+    v_peak = (amp - CONTACT.mu_k * G) * width
+    assert np.max(along) == pytest.approx(v_peak, rel=0.01)
+    assert np.max(np.abs(across)) < 1e-6 * v_peak
+    t_stop = width + v_peak / (CONTACT.mu_k * G)
+    slip = -(r.disp_rel_m[-1] @ unit)
+    assert slip == pytest.approx(0.5 * v_peak * t_stop, rel=0.01)
+
+
+@pytest.mark.parametrize("direction", [90.0, 37.0])
+def test_motion_along_one_direction_reproduces_the_one_dimensional_run(direction):
+    # Friction is isotropic: a record along any horizontal direction gives the 1-D response
+    # along that direction, nothing across it.
+    acc = random_2d(1.5 * CONTACT.critical_acc_m_s2, 6.0)[:, 0]
+    one = simulate_ssdfm(acc, FS, CONTACT)
+    rot = _rotation(direction)
+    two = simulate_ssdfm(acc[:, None] * rot[:, 0], FS, CONTACT)
+    assert one.sliding.any() and not one.sliding.all()
+    back = two.vel_rel_m_s @ rot  # into the record's own axes
+    np.testing.assert_allclose(back[:, 0], one.vel_rel_m_s[:, 0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(back[:, 1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(two.disp_rel_m @ rot[:, 0], one.disp_rel_m[:, 0], atol=1e-9)
+    np.testing.assert_allclose(two.acc_m_s2 @ rot[:, 0], one.acc_m_s2[:, 0], atol=1e-7)
+    np.testing.assert_array_equal(two.sliding, one.sliding)
+
+
 # ----------------------------------------------------------------------------------------------
 # Continuity and step-size convergence
 
