@@ -1,7 +1,9 @@
 """The pipeline's commands, on files only: simulate, validate, assess, slip, train-slip, calibrate.
 
 Each imports what it needs when it runs (the simulator's optional OpenSees,
-torch for the LSTM); none imports the service (FastAPI, SQLAlchemy, zenoh).
+torch for the LSTM); none imports the service (FastAPI, SQLAlchemy, zenoh). Only the
+simulator's light orientation constants (numpy alone) are imported up front, for the
+``simulate`` options.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import json
 from pathlib import Path
 
 from cli.common import CliError, read_json, write_atomic
+from clients.sim.orientation import DEFAULT_MAX_TILT_DEG, ORIENTATIONS
 
 SLIP_CLI_METHODS = ("lstm", "kcof", "threshold", "svm", "mlp", "edges")
 """``quaketag slip --method`` choices ('threshold' needs the phone's KCOF, ``--mu-k``)."""
@@ -59,7 +62,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         phones = scenario.default_phones(
             n_stories, args.phones_per_floor, skip_floors=tuple(args.skip_floor)
         )
-    result = scenario.simulate_scenario(motion, building, phones, seed=args.seed)
+    motion_y = (
+        None if args.ground_motion_y is None else _load_motion(args.ground_motion_y, args.scale)
+    )
+    result = scenario.simulate_scenario(
+        motion,
+        building,
+        phones,
+        seed=args.seed,
+        motion_y=motion_y,
+        orientation_mode=args.orientation,
+        max_tilt_deg=args.max_tilt_deg,
+    )
     out = scenario.write_scenario(result, args.out)
     report = validate_folder(out)
     if not report.ok:
@@ -157,12 +171,32 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="PEER .AT2 or two-column (time s, accel g) file, or "
         "'stochastic[:seed=K,pga_g=G,duration_s=T]'",
     )
-    sim.add_argument("--scale", type=float, default=1.0, help="factor on the ground motion")
+    sim.add_argument(
+        "--ground-motion-y",
+        help="the record's other horizontal component (a PEER pair, e.g. *_000 with *_090), "
+        "shaking the building's y frame; default: none, the building moves along x only",
+    )
+    sim.add_argument(
+        "--scale", type=float, default=1.0, help="factor on the ground motion (both components)"
+    )
+    sim.add_argument(
+        "--orientation",
+        choices=ORIENTATIONS,
+        default="aligned",
+        help="aligned (default): phones flat and level, x along the building's x; random: "
+        "each at a uniform heading on a surface tilted up to --max-tilt-deg",
+    )
+    sim.add_argument(
+        "--max-tilt-deg",
+        type=float,
+        default=DEFAULT_MAX_TILT_DEG,
+        help=f"largest surface tilt with --orientation random (default {DEFAULT_MAX_TILT_DEG})",
+    )
     sim.add_argument("--building", required=True, help="building.json (CONTRACT §2)")
     sim.add_argument("--phones-per-floor", type=int, default=3)
     sim.add_argument(
         "--phones",
-        help="JSON list (or file) of {floor, model, surface, furniture}; "
+        help="JSON list (or file) of {floor, model, surface, furniture, position_m, mount}; "
         "overrides --phones-per-floor",
     )
     sim.add_argument(
