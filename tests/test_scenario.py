@@ -110,6 +110,18 @@ def test_default_mix_and_phone_specs():
         scenario.parse_phones('[{"floor": 1, "colour": "red"}]')
     with pytest.raises(ValueError, match="unknown surface"):
         scenario.PhoneSpec(floor=0, surface="ice")
+    with pytest.raises(ValueError, match="position_m"):
+        scenario.PhoneSpec(floor=0, position_m=(1.0, "x"))
+    with pytest.raises(ValueError, match="mount"):
+        scenario.PhoneSpec(floor=0, mount="pocket")
+    motion = stochastic_ground_motion(seed=2, duration_s=4.0, pga_m_s2=1.0)
+    with pytest.raises(ValueError, match="off the floor plan"):
+        scenario.simulate_scenario(motion, BUILDING, [scenario.PhoneSpec(1, position_m=(99, 0))])
+    with pytest.raises(ValueError, match="orientation"):
+        scenario.simulate_scenario(motion, BUILDING, phones[:1], orientation_mode="tilted")
+    other = stochastic_ground_motion(seed=3, duration_s=4.0, pga_m_s2=1.0, fs=50.0)
+    with pytest.raises(ValueError, match="different time steps"):
+        scenario.simulate_scenario(motion, BUILDING, phones[:1], motion_y=other)
 
 
 def test_cli_simulate_writes_a_valid_folder(tmp_path, capsys):

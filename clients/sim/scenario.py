@@ -563,6 +563,13 @@ def _simulate_planar(
     t_s = response_x.t_s
 
     building_id = building_doc["building_id"]
+    half = np.asarray(plan.size_m) / 2.0
+    for spec in phones:
+        if spec.position_m is not None and np.any(np.abs(spec.position_m) > half):
+            raise ValueError(
+                f"phone position_m {list(spec.position_m)} lies off the floor plan "
+                f"{list(plan.size_m)} m (positions are from the floor's centre)"
+            )
     sim_phones = []
     for index, spec in enumerate(phones):
         rng = np.random.default_rng([seed, index])
