@@ -80,7 +80,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"warning: {warning}")
     for problem in report.problems:
         print(f"problem: {problem}")
-    print(f"{args.folder}: {'valid' if report.ok else 'INVALID'} contract v1 folder")
+    print(f"{args.folder}: {'valid' if report.ok else 'INVALID'} contract v2 folder")
     return 0 if report.ok else 1
 
 
@@ -177,7 +177,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--quiet", action="store_true", help="do not print the truth table")
     sim.set_defaults(func=cmd_simulate)
 
-    val = sub.add_parser("validate", help="check a folder against the data contract v1")
+    val = sub.add_parser("validate", help="check a folder against the data contract v2")
     val.add_argument("folder")
     val.set_defaults(func=cmd_validate)
 

@@ -1,28 +1,8 @@
 """Readers for recorded phone files and building descriptions (CONTRACT §1-2).
 
-Three recording formats are read, told apart by the CSV's header line:
-
-``contract``
-    ``time_s,ax_mps2,ay_mps2,az_mps2``; UNIX epoch stamps as the phone wrote
-    them (CONTRACT §1).
-``phyphox``
-    ``"Time (s)","Acceleration x (m/s^2)","Acceleration y (m/s^2)","Acceleration z (m/s^2)"``,
-    time in seconds from the start. phyphox's "Acceleration with g" export
-    usually adds a fifth ``"Absolute acceleration (m/s^2)"`` column, which is
-    derived from the other three and ignored. Besides the comma/decimal-point
-    CSV of the contract, the app's export dialog offers tab- and
-    semicolon-separated variants (the latter with decimal commas); those are
-    read too.
-``sensor-kinetics``
-    Sensor Kinetics Pro, the app of the seed's experiments (seed Ch. 4):
-    ``time,X_value,Y_value,Z_value``, time in seconds from the start, or its
-    locale variant with ``;`` separators and ``,`` decimal marks. Its values
-    are m/s^2: the app shows Android's accelerometer events, whose unit is
-    m/s^2, and no g export option is known, so no unit option is offered. A
-    file whose median |a| is near 1 instead of near g gets a warning (see
-    ``PhoneRecording.warnings``) rather than a silent factor of 9.8.
-
-For the two app formats the metadata must give ``start_epoch_s``: the stamps
+Three recording formats are read, told apart by the CSV's header line
+(:mod:`pipeline.csvformats`): the contract's, a phyphox export and a Sensor Kinetics
+export. For the two app formats the metadata must give ``start_epoch_s``: the stamps
 become ``start_epoch_s + time``.
 
 Stamps are kept exactly as written and in file order (never sorted): one
@@ -30,13 +10,19 @@ output row per input row is a contract promise of later steps (``quaketag
 slip``). Cleaning repeated, backwards and bursty stamps is
 :func:`pipeline.resample.clean_stamps`' job.
 
+A phone's pair may have beside it ``<stem>.noise.csv`` (CONTRACT §1): the phone lying
+still within the 24 h before the recording, so that the recording may start at its
+trigger (CONTRACT §7). :func:`read_folder` reads it into the recording's ``noise`` when it
+passes :func:`pipeline.contract.noise_problems`; one that does not is left out with the
+reason in :attr:`FolderReading.notes`, and the recording is read all the same.
+
 A folder may also hold, beside a phone's pair, ``<stem>.calibration.json``: the
 phone's six-position calibration as ``quaketag calibrate --out`` writes it (seed
 §3.3.1). Not in CONTRACT §1 (whose folders have none, and read as before): an
 uncalibrated phone's scale error (about 1-2 % per axis) reaches the drift of a
 tall building's stories, whose floors move nearly together. :func:`read_folder`
-applies it (seed Eq. 3-12, per axis) to the phone's readings; a calibration
-without its recording is ignored.
+applies it (seed Eq. 3-12, per axis) to the phone's readings and its noise recording; a
+calibration without its recording is ignored.
 
 Errors are ``ValueError`` with a sentence naming the file and the problem;
 :func:`read_folder` turns a phone's error into a failure entry and goes on
@@ -55,31 +41,22 @@ import numpy as np
 
 from pipeline import contract
 from pipeline.calibration import POSITIONS, Calibration, position_problems
+from pipeline.csvformats import detect_format, parse_rows
 from pipeline.units import STANDARD_GRAVITY_M_S2
 
 __all__ = [
-    "SOURCE_FORMATS",
     "Building",
     "FolderReading",
+    "NoiseWindow",
     "PhoneMetadata",
     "PhoneRecording",
     "read_building",
     "read_folder",
     "read_metadata",
+    "read_noise",
     "read_recording",
     "read_six_positions",
 ]
-
-SOURCE_FORMATS = ("contract", "phyphox", "sensor-kinetics")
-
-_PHYPHOX_FIELDS = (
-    "time (s)",
-    "acceleration x (m/s^2)",
-    "acceleration y (m/s^2)",
-    "acceleration z (m/s^2)",
-)
-_PHYPHOX_ABSOLUTE = "absolute acceleration (m/s^2)"
-_SENSOR_KINETICS_FIELDS = ("time", "x_value", "y_value", "z_value")
 
 GRAVITY_CHECK_RANGE_M_S2 = (0.5 * STANDARD_GRAVITY_M_S2, 1.5 * STANDARD_GRAVITY_M_S2)
 """Median |a| outside this range earns a warning: a phone at rest reads about g."""
@@ -96,8 +73,11 @@ class PhoneMetadata:
 
     ``nominal_rate_hz`` is the rate the phone was asked for, Hz;
     ``start_epoch_s`` (UNIX epoch seconds) is given only for app exports whose
-    time column counts seconds from the start. ``extra`` keeps fields the
-    contract does not know (they also earn a warning on the recording).
+    time column counts seconds from the start. ``heading_deg`` is the compass azimuth
+    of the phone's x axis (degrees clockwise from north, [0, 360); indoors often tens of
+    degrees off) and ``position_m`` where on its floor it lies ((x, y) m, building
+    frame), when given. ``extra`` keeps fields the contract does not know (they also
+    earn a warning on the recording).
     """
 
     device_id: str
@@ -107,6 +87,8 @@ class PhoneMetadata:
     nominal_rate_hz: float
     surface: str | None = None
     start_epoch_s: float | None = None
+    heading_deg: float | None = None
+    position_m: tuple[float, float] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -142,8 +124,12 @@ def _metadata_from_dict(
         "nominal_rate_hz",
         "surface",
         "start_epoch_s",
+        "heading_deg",
+        "position_m",
     }
     start = doc.get("start_epoch_s")
+    heading = doc.get("heading_deg")
+    position = doc.get("position_m")
     metadata = PhoneMetadata(
         device_id=doc["device_id"],
         building_id=doc["building_id"],
@@ -152,6 +138,8 @@ def _metadata_from_dict(
         nominal_rate_hz=float(doc["nominal_rate_hz"]),
         surface=doc.get("surface"),
         start_epoch_s=None if start is None else float(start),
+        heading_deg=None if heading is None else float(heading),
+        position_m=None if position is None else (float(position[0]), float(position[1])),
         extra={k: v for k, v in doc.items() if k not in known},
     )
     return metadata, list(report.warnings)
@@ -184,7 +172,10 @@ class Building:
 
     ``story_heights_m[k - 1]`` is the height of story k, which joins floor
     k - 1 and floor k, in m. ``location`` is ``{"lat": ..., "lon": ...}`` in
-    degrees when given. ``extra`` keeps keys the contract does not name.
+    degrees when given. Optional too: ``axes_azimuth_deg``, the azimuth of the
+    building's x axis (degrees clockwise from north); ``floor_masses_kg[k - 1]``, the
+    mass of floor k (floors 1..N), kg; ``priority``, 1 = assess first. ``extra`` keeps
+    keys the contract does not name.
     """
 
     building_id: str
@@ -192,6 +183,9 @@ class Building:
     structure_type: str
     name: str | None = None
     location: dict[str, float] | None = None
+    axes_azimuth_deg: float | None = None
+    floor_masses_kg: tuple[float, ...] | None = None
+    priority: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -206,14 +200,28 @@ class Building:
         if not report.ok:
             raise ValueError("; ".join(report.problems))
         assert isinstance(doc, dict)  # validate_building rejects anything else
-        known = {"building_id", "story_heights_m", "structure_type", "name", "location"}
+        known = {
+            "building_id",
+            "story_heights_m",
+            "structure_type",
+            "name",
+            "location",
+            "axes_azimuth_deg",
+            "floor_masses_kg",
+            "priority",
+        }
         location = doc.get("location")
+        azimuth = doc.get("axes_azimuth_deg")
+        masses = doc.get("floor_masses_kg")
         return cls(
             building_id=doc["building_id"],
             story_heights_m=tuple(float(h) for h in doc["story_heights_m"]),
             structure_type=doc["structure_type"],
             name=doc.get("name"),
             location=None if location is None else dict(location),
+            axes_azimuth_deg=None if azimuth is None else float(azimuth),
+            floor_masses_kg=None if masses is None else tuple(float(m) for m in masses),
+            priority=doc.get("priority"),
             extra={k: v for k, v in doc.items() if k not in known},
         )
 
@@ -230,6 +238,18 @@ def read_building(path: str | Path) -> Building:
 
 
 @dataclass(frozen=True)
+class NoiseWindow:
+    """A phone lying still before its recording (CONTRACT §1 noise recording, or the noise
+    window a phone sends the service): ``time_s`` (n,) UNIX epoch seconds as stamped,
+    ``acc_m_s2`` (n, 3) phone-frame x, y, z in m/s^2, gravity included, both read-only;
+    ``source`` names where it came from."""
+
+    time_s: np.ndarray
+    acc_m_s2: np.ndarray
+    source: str
+
+
+@dataclass(frozen=True)
 class PhoneRecording:
     """One phone's recording as written, plus its metadata.
 
@@ -238,7 +258,7 @@ class PhoneRecording:
     repeat, step backwards or come in bursts (clean them with
     :func:`pipeline.resample.clean_stamps`). ``acc_m_s2`` (n, 3) are the
     phone-frame axes x, y, z in m/s^2, gravity included. Both arrays are
-    read-only. ``source_format`` is one of :data:`SOURCE_FORMATS`;
+    read-only. ``source_format`` is one of :data:`pipeline.csvformats.SOURCE_FORMATS`;
     ``warnings`` are allowed-but-suspicious findings for the provenance.
     """
 
@@ -250,6 +270,8 @@ class PhoneRecording:
     calibration_source: str | None = None
     """Where the calibration applied to ``acc_m_s2`` came from, if any: the sidecar's file
     name (module docstring) or the service's device registration."""
+    noise: NoiseWindow | None = None
+    """The phone lying still before the recording, when a valid noise recording was given."""
 
     @property
     def device_id(self) -> str:
@@ -258,60 +280,6 @@ class PhoneRecording:
     @property
     def n_samples(self) -> int:
         return int(self.time_s.size)
-
-
-def _split_header(line: str) -> tuple[str, list[str]]:
-    """The delimiter of a header line and its fields (quotes and blanks stripped)."""
-    for delimiter in (";", "\t", ","):
-        if delimiter in line:
-            fields = [f.strip().strip('"').strip().lower() for f in line.split(delimiter)]
-            return delimiter, fields
-    return ",", [line.strip().strip('"').strip().lower()]
-
-
-def _detect_format(header: str, where: str) -> tuple[str, str, int]:
-    """(source_format, delimiter, number of columns) from a CSV header line."""
-    if header.strip() == contract.CSV_HEADER:
-        return "contract", ",", 4
-    delimiter, fields = _split_header(header)
-    if tuple(fields) == _PHYPHOX_FIELDS:
-        return "phyphox", delimiter, 4
-    if tuple(fields) == (*_PHYPHOX_FIELDS, _PHYPHOX_ABSOLUTE):
-        return "phyphox", delimiter, 5
-    if tuple(fields) == _SENSOR_KINETICS_FIELDS and delimiter in (",", ";"):
-        return "sensor-kinetics", delimiter, 4
-    raise ValueError(
-        f"{where}: header {header.strip()!r} is none of the known formats: contract "
-        f"{contract.CSV_HEADER!r}, a phyphox acceleration export, or a Sensor Kinetics "
-        "export 'time,X_value,Y_value,Z_value'"
-    )
-
-
-def _parse_rows(
-    rows: list[str], line_numbers: list[int], delimiter: str, n_columns: int, where: str
-) -> np.ndarray:
-    """Parse data rows into an (n, n_columns) float array; ValueError naming the bad line."""
-    try:
-        data = np.loadtxt(rows, delimiter=delimiter, ndmin=2, dtype=float, comments=None)
-    except ValueError:
-        data = None
-    if data is None or data.shape[1] != n_columns:
-        # Slow path, only to name the first bad line in the error.
-        for row, line_no in zip(rows, line_numbers, strict=True):
-            cells = row.split(delimiter)
-            if len(cells) != n_columns:
-                raise ValueError(
-                    f"{where}: line {line_no} has {len(cells)} columns, expected {n_columns} "
-                    f"({row.strip()!r})"
-                ) from None
-            try:
-                [float(c) for c in cells]
-            except ValueError:
-                raise ValueError(
-                    f"{where}: line {line_no} is not {n_columns} numbers ({row.strip()!r})"
-                ) from None
-        raise ValueError(f"{where}: rows could not be read as {n_columns} numbers")
-    return data
 
 
 def read_recording(
@@ -347,7 +315,7 @@ def read_recording(
     lines = text.splitlines()
     if not lines:
         raise ValueError(f"{where}: the file is empty")
-    source_format, delimiter, n_columns = _detect_format(lines[0], where)
+    source_format, delimiter, n_columns = detect_format(lines[0], where)
 
     line_numbers = [i for i, line in enumerate(lines[1:], start=2) if line.strip()]
     rows = [lines[i - 1] for i in line_numbers]
@@ -357,7 +325,7 @@ def read_recording(
         rows = [row.replace(",", ".") for row in rows]
     if len(rows) < 2:
         raise ValueError(f"{where}: {len(rows)} sample(s) after the header; at least 2 needed")
-    data = _parse_rows(rows, line_numbers, delimiter, n_columns, where)[:, :4]
+    data = parse_rows(rows, line_numbers, delimiter, n_columns, where)[:, :4]
 
     finite = np.isfinite(data).all(axis=1)
     if not finite.all():
@@ -425,12 +393,15 @@ class FolderReading:
     ``failures`` are ``(stem, reason)`` for those that did not, and
     ``failed_metadata`` holds the metadata of the failed ones whose JSON is
     valid (a CSV that does not parse still names its device and floor).
+    ``notes`` are ``(stem, reason)`` for what was left out without leaving out a
+    phone: a noise recording refused, or one without its recording.
     """
 
     building: Building
     recordings: tuple[PhoneRecording, ...]
     failures: tuple[tuple[str, str], ...]
     failed_metadata: dict[str, PhoneMetadata] = field(default_factory=dict)
+    notes: tuple[tuple[str, str], ...] = ()
 
     def rejections(self) -> list[tuple[int | None, str, str]]:
         """``(floor, device_id, reason)`` of every failure, as an assessment's
@@ -448,15 +419,21 @@ class FolderReading:
 
 def with_calibration(recording: PhoneRecording, doc: object, source: str) -> PhoneRecording:
     """``recording`` with the calibration document ``doc`` (parsed JSON, as ``quaketag
-    calibrate`` writes it) applied, seed Eq. 3-12 per axis; ``source`` names where it came
-    from. ValueError naming ``source`` when ``doc`` is not a calibration document."""
+    calibrate`` writes it) applied, seed Eq. 3-12 per axis, to its samples and its noise
+    window; ``source`` names where it came from. ValueError naming ``source`` when ``doc``
+    is not a calibration document."""
     try:
         calibration = Calibration.from_dict(doc)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
     acc = calibration.apply(recording.acc_m_s2)
     acc.setflags(write=False)
-    return replace(recording, acc_m_s2=acc, calibration_source=source)
+    noise = recording.noise
+    if noise is not None:
+        noise_acc = calibration.apply(noise.acc_m_s2)
+        noise_acc.setflags(write=False)
+        noise = replace(noise, acc_m_s2=noise_acc)
+    return replace(recording, acc_m_s2=acc, calibration_source=source, noise=noise)
 
 
 def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
@@ -468,6 +445,24 @@ def calibrated(recording: PhoneRecording, path: str | Path) -> PhoneRecording:
     return with_calibration(recording, _read_json(path), path.name)
 
 
+def read_noise(path: str | Path, recording_start_s: float) -> NoiseWindow:
+    """Read a noise recording ``<stem>.noise.csv`` (CONTRACT §1) for a recording that
+    starts at ``recording_start_s`` (UNIX epoch s). ValueError naming the file when its
+    header or rows are not the contract's, or it fails
+    :func:`pipeline.contract.noise_problems` (too short, taken after the recording or more
+    than 24 h before it, not still)."""
+    path = Path(path)
+    data = contract.load_contract_csv(path)
+    problems = contract.noise_problems(data, path.name, recording_start_s)
+    if problems:
+        raise ValueError("; ".join(problems))
+    time_s = data[:, 0].copy()
+    acc = np.ascontiguousarray(data[:, 1:4])
+    time_s.setflags(write=False)
+    acc.setflags(write=False)
+    return NoiseWindow(time_s, acc, path.name)
+
+
 def read_folder(folder: str | Path) -> FolderReading:
     """Read ``building.json`` and every ``<stem>.csv`` + ``<stem>.json`` pair in ``folder``.
 
@@ -475,7 +470,8 @@ def read_folder(folder: str | Path) -> FolderReading:
     ``building.json`` (or a folder that is not one) is a ValueError; a phone
     that fails to read (its calibration too, when it has one), a CSV or JSON without its
     partner, and a repeated device_id become failure entries and the other phones are
-    still read.
+    still read. A phone's ``<stem>.noise.csv`` goes into its recording's ``noise``
+    (:func:`read_noise`); one refused, or without its recording, becomes a note.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -486,7 +482,18 @@ def read_folder(folder: str | Path) -> FolderReading:
     building = read_building(building_path)
 
     building_stem = Path(contract.BUILDING_FILE).stem
-    csv_stems = {p.stem for p in folder.glob("*.csv") if p.is_file()}
+    csv_stems = {
+        p.stem for p in folder.glob("*.csv") if p.is_file() and not contract.is_noise_file(p)
+    }
+    noise_stems = {
+        p.name[: -len(contract.NOISE_SUFFIX)]
+        for p in folder.glob(f"*{contract.NOISE_SUFFIX}")
+        if p.is_file()
+    }
+    notes = [
+        (stem, f"{stem}{contract.NOISE_SUFFIX} has no {stem}.csv beside it; ignored")
+        for stem in sorted(noise_stems - csv_stems)
+    ]
     json_stems = {
         p.stem
         for p in folder.glob("*.json")
@@ -518,6 +525,14 @@ def read_folder(folder: str | Path) -> FolderReading:
             recording = read_recording(
                 folder / f"{stem}.csv", folder / f"{stem}.json", building=building
             )
+            if stem in noise_stems:
+                try:
+                    noise = read_noise(
+                        folder / f"{stem}{contract.NOISE_SUFFIX}", float(recording.time_s.min())
+                    )
+                    recording = replace(recording, noise=noise)
+                except ValueError as exc:
+                    notes.append((stem, f"noise recording refused: {exc}"))
             calibration = folder / f"{stem}{contract.CALIBRATION_SUFFIX}"
             if calibration.is_file():
                 recording = calibrated(recording, calibration)
@@ -536,6 +551,7 @@ def read_folder(folder: str | Path) -> FolderReading:
         recordings=tuple(recordings),
         failures=tuple(sorted(failures)),
         failed_metadata=failed_metadata,
+        notes=tuple(sorted(notes)),
     )
 
 

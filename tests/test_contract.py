@@ -65,12 +65,25 @@ def test_calibration_sidecars_are_warnings_not_problems(tmp_path):
         ({"building_id": "other"}, "differs from building.json"),
         ({"nominal_rate_hz": 0}, "must be positive"),
         ({"nominal_rate_hz": True}, "wrong type"),
+        ({"heading_deg": 360.0}, "heading_deg 360.0 is not in [0, 360) degrees"),
+        ({"heading_deg": -0.5}, "is not in [0, 360)"),
+        ({"heading_deg": "north"}, "'heading_deg' has the wrong type"),
+        ({"position_m": [1.0, "a"]}, "position_m [1.0, 'a'] is not two finite numbers"),
+        ({"position_m": [1.0]}, "is not two finite numbers"),
+        ({"position_m": "12,4"}, "'position_m' has the wrong type"),
     ],
 )
 def test_bad_metadata_is_reported(tmp_path, overrides, needle):
     report = contract.validate_folder(write_folder(tmp_path, n_phones=1, meta_overrides=overrides))
     assert not report.ok
     assert any(needle in p for p in report.problems), report.problems
+
+
+def test_v2_metadata_is_valid_and_known(tmp_path):
+    overrides = {"heading_deg": 212.0, "position_m": [12.5, 4]}
+    report = contract.validate_folder(write_folder(tmp_path, meta_overrides=overrides))
+    assert report.ok, report.problems
+    assert not any("unknown metadata fields" in w for w in report.warnings)
 
 
 def test_missing_metadata_field(tmp_path):
@@ -135,11 +148,67 @@ def test_wrong_header_and_unpaired_files(tmp_path):
         ({"story_heights_m": [3.0, -1.0]}, "story 2 height"),
         ({"location": {"lat": 95, "lon": 0}}, "location.lat"),
         ({"structure_type": 3}, "wrong type"),
+        ({"axes_azimuth_deg": 360}, "axes_azimuth_deg 360 is not in [0, 360)"),
+        ({"axes_azimuth_deg": "30"}, "'axes_azimuth_deg' has the wrong type"),
+        ({"floor_masses_kg": [4e5, 4e5, 4e5]}, "has 3 values; floors 1..4 need 4"),
+        ({"floor_masses_kg": [4e5, 4e5, 0, 4e5]}, "floor 3 mass 0 is not a positive number"),
+        ({"priority": 0}, "priority 0 must be >= 1"),
+        ({"priority": 1.0}, "'priority' has the wrong type"),
+        ({"priority": True}, "'priority' has the wrong type"),
     ],
 )
 def test_bad_building_is_reported(change, needle):
     report = contract.validate_building({**BUILDING, **change})
     assert any(needle in p for p in report.problems), report.problems
+
+
+def test_v2_building_keys_are_valid():
+    doc = {**BUILDING, "axes_azimuth_deg": 30.0, "floor_masses_kg": [4.1e5, 4e5, 4e5, 3.2e5]}
+    assert contract.validate_building({**doc, "priority": 1}).ok
+
+
+def write_noise(folder, stem, start_s, seconds=12.0, rate=100.0, sd=0.01, header=None):
+    t = start_s + np.arange(0, seconds, 1 / rate)
+    acc = sd * np.random.default_rng(0).standard_normal((t.size, 3)) + [0.0, 0.0, 9.81]
+    rows = [f"{x:.6f},{a:.5f},{b:.5f},{c:.5f}" for x, (a, b, c) in zip(t, acc, strict=True)]
+    text = (header or contract.CSV_HEADER) + "\n" + "\n".join(rows) + "\n"
+    (folder / f"{stem}{contract.NOISE_SUFFIX}").write_text(text)
+
+
+def test_a_noise_recording_lets_a_recording_start_at_its_trigger(tmp_path):
+    """CONTRACT §1: with a valid noise recording beside it, 12 s from the trigger is enough."""
+    folder = write_folder(tmp_path, n_phones=1, seconds=12.0)
+    report = contract.validate_folder(folder)
+    assert any("needs >= 20" in p for p in report.problems)
+    write_noise(folder, "b17-f0-p01", 1767225600.0 - 3600.0)
+    report = contract.validate_folder(folder)
+    assert report.ok, report.problems
+
+
+@pytest.mark.parametrize(
+    ("start_offset_s", "kwargs", "needle"),
+    [
+        (-3600.0, {"seconds": 5.0}, "spans 5.0 s, a noise recording needs >= 10.0 s"),
+        (30.0, {}, "starts 30.0 s after its recording"),
+        (-25 * 3600.0, {}, "ends 25.0 h before its recording; at most 24 h"),
+        (-3600.0, {"sd": 1.0}, "a phone lying still scatters by at most"),
+        (-3600.0, {"header": "t,x,y,z"}, "header 't,x,y,z'"),
+    ],
+)
+def test_a_bad_noise_recording_is_a_problem(tmp_path, start_offset_s, kwargs, needle):
+    folder = write_folder(tmp_path, n_phones=1)
+    write_noise(folder, "b17-f0-p01", 1767225600.0 + start_offset_s, **kwargs)
+    report = contract.validate_folder(folder)
+    assert any(needle in p for p in report.problems), report.problems
+    assert not any("has no b17-f0-p01.noise.json" in p for p in report.problems)
+
+
+def test_a_noise_recording_without_its_recording_is_a_warning(tmp_path):
+    folder = write_folder(tmp_path, n_phones=1)
+    write_noise(folder, "b17-f5-p09", 1767225600.0 - 60.0)
+    report = contract.validate_folder(folder)
+    assert report.ok, report.problems
+    assert any("b17-f5-p09.noise.csv: a noise recording without" in w for w in report.warnings)
 
 
 @pytest.mark.parametrize(

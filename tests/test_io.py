@@ -191,7 +191,7 @@ def test_read_building(tmp_path):
         "steel-moment-frame",
         "Example Hall",
         {"lat": 34.05, "lon": -118.25},
-        {"year_built": 1971},
+        extra={"year_built": 1971},
     )
     assert b.n_stories == 2
     (tmp_path / "building.json").write_text(json.dumps({**BUILDING, "story_heights_m": [0]}))
@@ -288,3 +288,76 @@ def test_a_bad_calibration_rejects_its_phone_and_names_the_file(tmp_path, conten
     assert [r.device_id for r in reading.recordings] == ["b17-f0-p01"]
     ((stem, reason),) = reading.failures
     assert stem == "b17-f1-p01" and "b17-f1-p01.calibration.json" in reason and needle in reason
+
+
+def test_v2_metadata_and_building_keys_are_read(tmp_path):
+    doc = {**BUILDING, "axes_azimuth_deg": 30, "floor_masses_kg": [4e5, 3.2e5], "priority": 1}
+    (tmp_path / "building.json").write_text(json.dumps(doc))
+    b = read_building(tmp_path / "building.json")
+    assert (b.axes_azimuth_deg, b.floor_masses_kg, b.priority) == (30.0, (4e5, 3.2e5), 1)
+    assert b.extra == {"year_built": 1971}
+    path = write_pair(
+        tmp_path,
+        "p",
+        contract.CSV_HEADER,
+        contract_rows(),
+        meta("p", heading_deg=212, position_m=[12.5, 4]),
+    )
+    rec = read_recording(path)
+    assert (rec.metadata.heading_deg, rec.metadata.position_m) == (212.0, (12.5, 4.0))
+    assert rec.metadata.extra == {} and rec.warnings == ()
+    bad = write_pair(tmp_path, "q", contract.CSV_HEADER, contract_rows(), meta(heading_deg=400))
+    with pytest.raises(ValueError, match=r"heading_deg 400 is not in \[0, 360\)"):
+        read_recording(bad)
+
+
+def noise_rows(t0, seconds=12.0, rate=100.0):
+    t = t0 + np.arange(0.0, seconds, 1.0 / rate)
+    return [f"{x:.6f},0.011,-0.021,9.812" for x in t]
+
+
+def write_noise(folder, stem, rows, header=contract.CSV_HEADER):
+    text = header + "\n" + "\n".join(rows) + "\n"
+    (folder / f"{stem}{contract.NOISE_SUFFIX}").write_text(text, encoding="utf-8")
+
+
+def test_read_folder_reads_a_noise_recording_into_its_phone(tmp_path):
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    for stem in ("b17-f0-p01", "b17-f1-p01"):
+        write_pair(tmp_path, stem, contract.CSV_HEADER, contract_rows(), meta(stem))
+    write_noise(tmp_path, "b17-f1-p01", noise_rows(EPOCH - 600.0))
+    write_noise(tmp_path, "gone", noise_rows(EPOCH - 600.0))
+    scale, bias = [0.02, -0.015, 0.01], [0.1, -0.2, 0.15]
+    (tmp_path / "b17-f1-p01.calibration.json").write_text(json.dumps(_calibration_doc(scale, bias)))
+    reading = read_folder(tmp_path)
+    assert reading.failures == ()
+    plain, with_noise = reading.recordings
+    assert plain.noise is None
+    noise = with_noise.noise
+    assert noise.source == "b17-f1-p01.noise.csv" and noise.time_s.size == 1200
+    assert noise.time_s[0] == EPOCH - 600.0 and not noise.acc_m_s2.flags.writeable
+    expected = (np.array([0.011, -0.021, 9.812]) - bias) / (1.0 + np.array(scale))
+    np.testing.assert_allclose(noise.acc_m_s2[0], expected, atol=1e-12)  # calibrated too
+    assert reading.notes == (("gone", "gone.noise.csv has no gone.csv beside it; ignored"),)
+
+
+@pytest.mark.parametrize(
+    ("rows", "needle"),
+    [
+        (noise_rows(EPOCH - 600.0, seconds=4.0), "spans 4.0 s"),
+        (noise_rows(EPOCH + 1.0), "after its recording"),
+        (noise_rows(EPOCH - 2 * 86400.0), "at most 24 h"),
+        (["not,a,number,row"], "rows are not four numbers"),
+    ],
+)
+def test_a_refused_noise_recording_leaves_the_phone_in(tmp_path, rows, needle):
+    (tmp_path / "building.json").write_text(json.dumps(BUILDING))
+    write_pair(tmp_path, "p", contract.CSV_HEADER, contract_rows(), meta("p"))
+    write_noise(tmp_path, "p", rows)
+    reading = read_folder(tmp_path)
+    assert reading.failures == ()
+    (recording,) = reading.recordings
+    assert recording.noise is None
+    ((stem, reason),) = reading.notes
+    assert stem == "p" and reason.startswith("noise recording refused: p.noise.csv")
+    assert needle in reason

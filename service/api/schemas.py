@@ -130,6 +130,15 @@ class BuildingIn(_ContractDoc):
         description="selects the drift limits of the tag (CONTRACT §4)"
     )
     location: Location | None = None
+    axes_azimuth_deg: float | None = Field(
+        None, ge=0, lt=360, description="azimuth of the building's x axis, degrees from north"
+    )
+    floor_masses_kg: list[Annotated[float, Field(gt=0)]] | None = Field(
+        None,
+        max_length=MAX_STORIES,
+        description="masses of floors 1..N, kg (one per story; checked with the building)",
+    )
+    priority: int | None = Field(None, ge=1, description="1 = assess first (hospitals...)")
 
 
 class DeviceIn(_ContractDoc):
@@ -147,6 +156,19 @@ class DeviceIn(_ContractDoc):
     )
     start_epoch_s: float | None = Field(
         None, description="only for app exports with relative time (CONTRACT §1); unused here"
+    )
+    heading_deg: float | None = Field(
+        None,
+        ge=0,
+        lt=360,
+        description="compass azimuth of the phone's x axis, degrees clockwise from north "
+        "(a prior: indoors often tens of degrees off)",
+    )
+    position_m: list[float] | None = Field(
+        None,
+        min_length=2,
+        max_length=2,
+        description="where on its floor the phone lies, [x, y] m in the building frame",
     )
     calibration: dict[str, Any] | None = Field(
         None,

@@ -8,8 +8,10 @@ import json
 import pytest
 from sqlalchemy import func, select
 
+from pipeline import io
 from protocol.wire import frame_to_json
 from service.store.models import Building, Device
+from service.workers.assessment import load_reading
 from tests.service.helpers import BUILDING, admin, bearer, device_doc, make_frame, register
 
 CALIBRATION = {
@@ -63,6 +65,12 @@ def test_building_registration_is_idempotent(client, sessions):
         {"notes": {"deep": [1.0, float("inf")]}},
         {"bad key": 1},
         {f"extra_{i}": i for i in range(33)},
+        {"axes_azimuth_deg": 360.0},
+        {"axes_azimuth_deg": "30"},
+        {"floor_masses_kg": [4e5, 4e5]},  # the building has 4 stories: floors 1..4
+        {"floor_masses_kg": [4e5, 4e5, 4e5, 0.0]},
+        {"priority": 0},
+        {"priority": 1.0},
     ],
 )
 def test_invalid_building_is_422_and_not_stored(client, sessions, change):
@@ -190,6 +198,12 @@ def _chunk_json():
         (device_doc(calibration={"format": "other", "version": 1}), 422, "invalid_input"),
         (device_doc(calibration=dict(CALIBRATION, scale=[[0.0]])), 422, "invalid_input"),
         (device_doc(calibration="six positions"), 422, "invalid_input"),
+        (device_doc(heading_deg=360.0), 422, "invalid_input"),
+        (device_doc(heading_deg=-1.0), 422, "invalid_input"),
+        (device_doc(heading_deg="212"), 422, "invalid_input"),
+        (device_doc(position_m=["a", 4.0]), 422, "invalid_input"),
+        (device_doc(position_m=[12.5]), 422, "invalid_input"),
+        (device_doc(position_m="12.5,4"), 422, "invalid_input"),
     ],
 )
 def test_invalid_device_is_refused_and_not_stored(client, sessions, doc, status, code):
@@ -198,6 +212,21 @@ def test_invalid_device_is_refused_and_not_stored(client, sessions, doc, status,
     assert r.status_code == status, r.text
     assert r.json()["code"] == code
     assert count(sessions, Device) == 0
+
+
+def test_v2_keys_are_stored_and_reach_the_chains_metadata(client, sessions):
+    building = {**BUILDING, "axes_azimuth_deg": 30.0, "floor_masses_kg": [4e5] * 4}
+    r = client.post("/v1/buildings", json={**building, "priority": 1}, headers=admin())
+    assert r.status_code == 201, r.text
+    doc = device_doc(heading_deg=212.0, position_m=[12.5, 4.0])
+    assert client.post("/v1/devices", json=doc, headers=admin()).status_code == 201
+    assert client.get("/v1/devices/b17-f1-p01", headers=admin()).json()["metadata"] == doc
+    with sessions() as session:
+        reading = load_reading(session, "b17", 0, 1)
+        stored = session.get(Device, "b17-f1-p01").doc
+    assert (reading.building.axes_azimuth_deg, reading.building.priority) == (30.0, 1)
+    metadata = io.PhoneMetadata.from_dict(stored)
+    assert (metadata.heading_deg, metadata.position_m) == (212.0, (12.5, 4.0))
 
 
 def test_unknown_resources_are_404(client):
