@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import stats
 
 from pipeline.orientation import (
     Leveling,
@@ -47,6 +48,7 @@ from pipeline.orientation import (
 )
 
 __all__ = [
+    "COMPASS_AGREEMENT_QUANTILE",
     "BuildingHeadings",
     "FloorRelation",
     "HeadingInput",
@@ -174,6 +176,13 @@ class BuildingHeadings:
         raise KeyError(device_id)
 
 
+COMPASS_AGREEMENT_QUANTILE = 0.99
+"""The compasses disagree (a steel frame bending them unevenly, a phone beside a magnet)
+when the sum of their squared residuals about the fit, in compass sds, exceeds this
+quantile of chi-square with one degree of freedom per compass less the fitted offset;
+the building's axes are then not taken from them."""
+
+
 @dataclass(frozen=True)
 class _Floor:
     """One floor's reference phone, its members' headings relative to it (rad), and its
@@ -215,57 +224,18 @@ def building_headings(
     }
     if len({x.shape for x, _ in cleaned.values()}) > 1:
         raise ValueError("records must share one grid (the same number of samples)")
-    align = {
-        "robust_c": settings.robust_c,
-        "block_s": settings.block_s,
-        "min_coherence": settings.min_coherence,
-    }
-    max_relation_sd = math.radians(settings.max_relation_sd_deg)
     pairs: list[tuple[str, str, float, float]] = []  # (a, b, heading_b - heading_a, sd)
     why: dict[str, str] = {}  # why a phone is not tied to its floor's reference
     floors: dict[int, _Floor] = {}
     relations: dict[int, FloorRelation] = {}
 
-    def relation_reason(rel: RelativeHeading) -> str | None:
-        if rel.reason is None and rel.sd_rad > max_relation_sd:
-            return f"too uncertain (sd {math.degrees(rel.sd_rad):.1f} deg)"
-        return rel.reason
-
-    low, high = settings.floor_band_hz
-    band_text = f"{low:g}-{min(high, 0.45 * fs):g} Hz"
     for floor in sorted({p.floor for p in phones}):
         members = sorted(p.device_id for p in phones if p.floor == floor)
-        band = {i: band_pass_horizontal(cleaned[i][0], fs, settings.floor_band_hz) for i in members}
-        power = {i: float(np.sum(cleaned[i][1] * np.sum(band[i] ** 2, axis=1))) for i in members}
-        candidates = sorted((i for i in members if power[i] > 0), key=lambda i: (-power[i], i))
-        if not candidates:
-            for i in members:
-                why[i] = "no usable samples"
+        fl = _within_floor(members, cleaned, fs, settings, pairs, why)
+        if fl is None:
             relations[floor] = FloorRelation(floor, None, None, "no usable samples")
-            continue
-        ref = candidates[0]
-        angles = {ref: 0.0}
-        for i in members:
-            if i == ref:
-                continue
-            w = np.minimum(cleaned[ref][1], cleaned[i][1])
-            rel = align_band_passed(band[ref], band[i], w, fs, band_text=band_text, **align)
-            reason = relation_reason(rel)
-            if reason is None:
-                angles[i] = rel.angle_rad
-                pairs.append((ref, i, rel.angle_rad, rel.sd_rad))
-            else:
-                why[i] = f"against floor mate {ref}: {reason}"
-        total = np.zeros_like(cleaned[ref][0])
-        weight = np.zeros(total.shape[0])
-        for i, angle in angles.items():
-            x, w = cleaned[i]
-            total += w[:, None] * rotate_horizontal(x, angle)
-            weight += w
-        mean = np.divide(
-            total, weight[:, None], out=np.zeros_like(total), where=weight[:, None] > 0
-        )
-        floors[floor] = _Floor(ref, angles, mean, (weight > 0).astype(float))
+        else:
+            floors[floor] = fl
 
     base = min(floors) if floors else None
     qs_band = (settings.quasi_static_low_hz, settings.quasi_static_fraction * first_mode_hz)
@@ -283,8 +253,8 @@ def building_headings(
             else:
                 w = fl.weight * floors[base].weight
                 qs = band_pass_horizontal(fl.mean_m_s2, fs, qs_band)
-                rel = align_band_passed(base_qs, qs, w, fs, band_text=qs_text, **align)
-                reason = relation_reason(rel)
+                rel = align_band_passed(base_qs, qs, w, fs, band_text=qs_text, **_align(settings))
+                reason = _relation_reason(rel, settings)
             if reason is None:
                 pairs.append((floors[base].reference, fl.reference, rel.angle_rad, rel.sd_rad))
             else:
@@ -299,21 +269,86 @@ def building_headings(
                 compass[p.device_id] = value
     gauge = None if base is None else floors[base].reference
     solved = _solve(ids, gauge, pairs, compass, math.radians(settings.compass_sd_deg))
-    return _result(phones, floors, relations, why, solved, gauge, base, axes_azimuth_deg, settings)
+    return _result(
+        phones,
+        solved,
+        floors=floors,
+        relations=relations,
+        why=why,
+        compass=frozenset(compass),
+        base=base,
+        axes_azimuth_deg=axes_azimuth_deg,
+        settings=settings,
+    )
+
+
+def _align(settings: HeadingSettings) -> dict[str, float]:
+    """The keywords of :func:`pipeline.orientation.align_band_passed` from ``settings``."""
+    return {
+        "robust_c": settings.robust_c,
+        "block_s": settings.block_s,
+        "min_coherence": settings.min_coherence,
+    }
+
+
+def _relation_reason(rel: RelativeHeading, settings: HeadingSettings) -> str | None:
+    """Why a data relation is not used: its own reason, or an sd over
+    ``max_relation_sd_deg``."""
+    if rel.reason is None and rel.sd_rad > math.radians(settings.max_relation_sd_deg):
+        return f"too uncertain (sd {math.degrees(rel.sd_rad):.1f} deg)"
+    return rel.reason
+
+
+def _within_floor(members, cleaned, fs, settings, pairs, why) -> _Floor | None:
+    """One floor: its reference phone (the most weighted band power), every mate's heading
+    relative to it (appended to ``pairs``; why not, to ``why``) and the floor's mean record
+    in the reference's frame; None when no phone has usable samples."""
+    low, high = settings.floor_band_hz
+    band_text = f"{low:g}-{min(high, 0.45 * fs):g} Hz"
+    band = {i: band_pass_horizontal(cleaned[i][0], fs, settings.floor_band_hz) for i in members}
+    power = {i: float(np.sum(cleaned[i][1] * np.sum(band[i] ** 2, axis=1))) for i in members}
+    candidates = sorted((i for i in members if power[i] > 0), key=lambda i: (-power[i], i))
+    if not candidates:
+        for i in members:
+            why[i] = "no usable samples"
+        return None
+    ref = candidates[0]
+    angles = {ref: 0.0}
+    for i in members:
+        if i == ref:
+            continue
+        w = np.minimum(cleaned[ref][1], cleaned[i][1])
+        rel = align_band_passed(band[ref], band[i], w, fs, band_text=band_text, **_align(settings))
+        reason = _relation_reason(rel, settings)
+        if reason is None:
+            angles[i] = rel.angle_rad
+            pairs.append((ref, i, rel.angle_rad, rel.sd_rad))
+        else:
+            why[i] = f"against floor mate {ref}: {reason}"
+    total = np.zeros_like(cleaned[ref][0])
+    weight = np.zeros(total.shape[0])
+    for i, angle in angles.items():
+        x, w = cleaned[i]
+        total += w[:, None] * rotate_horizontal(x, angle)
+        weight += w
+    mean = np.divide(total, weight[:, None], out=np.zeros_like(total), where=weight[:, None] > 0)
+    return _Floor(ref, angles, mean, (weight > 0).astype(float))
 
 
 @dataclass(frozen=True)
 class _Solution:
     """Headings relative to the gauge phone (rad) with their sds, the compasses' common
     offset (heading of the gauge phone with x_B north) and its sd, the phones tied to the
-    gauge by data, and the RMS of the compass residuals over their sd."""
+    gauge by data, and the sum of the squared compass residuals in compass sds with its
+    degrees of freedom."""
 
     heading: dict[str, float]
     sd: dict[str, float]
     offset: float | None
     offset_sd: float
     tied: frozenset[str]
-    compass_rms: float
+    compass_chi2: float
+    compass_dof: int
 
 
 def _components(ids: Sequence[str], pairs) -> dict[str, str]:
@@ -335,15 +370,13 @@ def _solve(ids, gauge, pairs, compass, compass_sd) -> _Solution:
     and ``x_i + offset = c_i`` (``compass_sd``), ``x_gauge = 0``; wrapped residuals,
     Gauss-Newton from a spanning-tree start (exact once the wraps agree)."""
     if gauge is None:
-        return _Solution({}, {}, None, math.inf, frozenset(), 0.0)
+        return _Solution({}, {}, None, math.inf, frozenset(), 0.0, 0)
     comp = _components(ids, pairs)
     tied = frozenset(i for i in ids if comp[i] == comp[gauge])
     with_offset = any(i in compass for i in tied)
-    start = _tree_start(ids, gauge, pairs, compass, comp, with_offset)
-    cols = {i: k for k, i in enumerate(i for i in ids if i != gauge and i in start)}
+    x, offset = _tree_start(ids, gauge, pairs, compass, comp, with_offset)
+    cols = {i: k for k, i in enumerate(i for i in ids if i != gauge and i in x)}
     n_cols = len(cols) + (1 if with_offset else 0)
-    x = dict(start)
-    offset = start.get("__offset__", 0.0)
     rows = [(a, b, d, max(sd, 1e-9)) for a, b, d, sd in pairs if a in x and b in x]
     marks = [(i, c) for i, c in compass.items() if i in x and with_offset]
     cov = np.zeros((n_cols, n_cols))
@@ -377,22 +410,23 @@ def _solve(ids, gauge, pairs, compass, compass_sd) -> _Solution:
         if with_offset:
             offset += step[-1]
     compass_res = [float(wrap_angle(c - x[i] - offset)) for i, c in marks]
-    rms = math.sqrt(np.mean(np.square(compass_res))) / compass_sd if compass_res else 0.0
+    chi2 = float(np.sum(np.square(compass_res))) / compass_sd**2
     sd = {i: math.sqrt(max(cov[k, k], 0.0)) for i, k in cols.items()}
     sd[gauge] = 0.0
     return _Solution(
-        heading={i: float(wrap_angle(v)) for i, v in x.items() if i != "__offset__"},
+        heading={i: float(wrap_angle(v)) for i, v in x.items()},
         sd=sd,
         offset=float(wrap_angle(offset)) if with_offset else None,
         offset_sd=math.sqrt(max(cov[-1, -1], 0.0)) if with_offset else math.inf,
         tied=tied,
-        compass_rms=rms,
+        compass_chi2=chi2,
+        compass_dof=len(marks) - 1,
     )
 
 
-def _tree_start(ids, gauge, pairs, compass, comp, with_offset) -> dict[str, float]:
-    """Start values: each component's spanning tree from a root, the gauge's at 0 and the
-    others shifted onto the compasses (with ``"__offset__"`` the compasses' offset)."""
+def _tree_start(ids, gauge, pairs, compass, comp, with_offset) -> tuple[dict[str, float], float]:
+    """Start values and the compasses' offset (0 without one): each component's spanning
+    tree from a root, the gauge's at 0 and the others shifted onto their compasses."""
     links: dict[str, list[tuple[str, float]]] = {i: [] for i in ids}
     for a, b, d, _ in pairs:
         links[a].append((b, d))
@@ -413,25 +447,43 @@ def _tree_start(ids, gauge, pairs, compass, comp, with_offset) -> dict[str, floa
 
     start = spread(gauge)
     if not with_offset:
-        return start
+        return start, 0.0
     offset = circular_mean([compass[i] - v for i, v in start.items() if i in compass])
-    start["__offset__"] = offset
     for root in sorted({comp[i] for i in compass} - {comp[gauge]}):
         part = spread(root)
         shift = circular_mean([compass[i] - offset - v for i, v in part.items() if i in compass])
         start.update({i: v + shift for i, v in part.items()})
-    return start
+    return start, offset
 
 
-def _result(phones, floors, relations, why, solved, gauge, base, axes_azimuth_deg, settings):
-    """The :class:`BuildingHeadings` of a solution: frame, sources and reasons."""
+def _result(
+    phones: Sequence[HeadingInput],
+    solved: _Solution,
+    *,
+    floors: dict[int, _Floor],
+    relations: dict[int, FloorRelation],
+    why: dict[str, str],
+    compass: frozenset[str],
+    base: int | None,
+    axes_azimuth_deg: float | None,
+    settings: HeadingSettings,
+) -> BuildingHeadings:
+    """The :class:`BuildingHeadings` of a solution: frame, sources and reasons. ``why``
+    says why a phone is not tied to its floor's reference (or a floor's reference to the
+    base floor's), ``compass`` which phones have a usable compass."""
+    gauge = None if base is None else floors[base].reference
     max_sd = math.radians(settings.max_sd_deg)
     frame, shift, offset_sd, frame_reason = "reference-phone", 0.0, 0.0, None
     if axes_azimuth_deg is not None:
         if solved.offset is None:
             frame_reason = "no usable compass on the phones the data tie together"
-        elif solved.compass_rms > 3.0:
-            frame_reason = f"the compasses disagree ({solved.compass_rms:.1f} sd RMS about the fit)"
+        elif solved.compass_dof > 0 and solved.compass_chi2 > stats.chi2.ppf(
+            COMPASS_AGREEMENT_QUANTILE, solved.compass_dof
+        ):
+            frame_reason = (
+                f"the compasses disagree (chi-square {solved.compass_chi2:.1f} on "
+                f"{solved.compass_dof} degrees of freedom)"
+            )
         else:
             frame = "building-axes"
             shift = solved.offset + math.radians(axes_azimuth_deg)
@@ -446,7 +498,10 @@ def _result(phones, floors, relations, why, solved, gauge, base, axes_azimuth_de
             out.append(PhoneHeading(i, p.floor, None, None, None, f"{cause}; no building frame"))
             continue
         if i not in solved.heading:
-            reason = f"{cause}; no compass to fall back on"
+            if i in compass:
+                reason = f"{cause}; no compass on the phones tied to {gauge} to relate its own to"
+            else:
+                reason = f"{cause}; no compass to fall back on"
             out.append(PhoneHeading(i, p.floor, None, None, None, reason))
             continue
         heading = float(wrap_angle(solved.heading[i] + shift))

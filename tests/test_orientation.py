@@ -273,6 +273,13 @@ def test_headings_in_the_building_axes_with_compass_priors():
         assert math.degrees(wrap_angle(b.heading_rad - a.heading_rad)) == pytest.approx(90.0)
 
 
+def test_compasses_that_disagree_do_not_fix_the_building_axes():
+    phones, _ = building_phones(16, compass_sd_deg=120.0)  # a steel frame bending them all
+    result = building_headings(phones, FS, first_mode_hz=2.0, axes_azimuth_deg=0.0)
+    assert result.frame == "reference-phone" and "compasses disagree" in result.frame_reason
+    assert all(p.usable and p.source == "data" for p in result.phones)
+
+
 def test_a_lone_phone_with_weak_shaking_gets_a_reason_never_a_silent_heading():
     phones, _ = building_phones(13, floors=(0, 1))
     rng = np.random.default_rng(14)
