@@ -152,8 +152,14 @@ def to_ns(time_s: np.ndarray, shift_s: int) -> np.ndarray:
 
 
 def noise_frame(device_id: str, time_ns: np.ndarray, acc: np.ndarray, noise_s: float) -> Frame:
-    """The first ``noise_s`` of a recording, rows with a non-increasing stamp left out."""
-    inside = np.flatnonzero(time_ns < time_ns[0] + int(noise_s * NS_PER_S))
+    """The first ``noise_s`` of a recording and the row just past it (so the window spans at
+    least ``noise_s``, CONTRACT §1, unless a gap follows), rows with a non-increasing stamp
+    left out."""
+    end_ns = time_ns[0] + int(noise_s * NS_PER_S)
+    inside = np.flatnonzero(time_ns < end_ns)
+    after = inside[-1] + 1
+    if after < time_ns.size and time_ns[after] <= end_ns + NS_PER_S:
+        inside = np.append(inside, after)
     keep = [int(inside[0])]
     for i in inside[1:]:
         if time_ns[i] > time_ns[keep[-1]]:

@@ -158,7 +158,8 @@ def assess(
     )
     with clock("integrate"):
         still = still_records(records.acc_m_s2, window)
-        if still.shape[0] < io.NOISE_MIN_S * fs:  # the records start shaking: noise windows
+        if still.shape[0] < (cfg.pre_event.end_s - cfg.pre_event.start_s) * fs:
+            # the records start shaking (uploads from the phones' triggers): noise windows
             still = fused_stillness(
                 [_still_x(phones[i]) for i in stage.members], stage.columns, building.n_floors
             )

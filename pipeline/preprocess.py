@@ -144,7 +144,7 @@ def own_grid(
 
 
 def _noise_grid(
-    noise: io.NoiseRecording | None, nominal_hz: float, fs_hz: float, gap: float
+    noise: io.NoiseWindow | None, nominal_hz: float, fs_hz: float, gap: float
 ) -> np.ndarray | None:
     """A noise window resampled at ``fs_hz`` on its own clock, (m, 3), its gaps left out;
     None without a window, or one whose stamps cannot be cleaned."""

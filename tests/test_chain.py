@@ -227,7 +227,7 @@ def _as_triggered(folder, out, pre_trigger_s=2.0):
     for csv in sorted(out.glob("*.csv")):
         head, *rows = csv.read_text().splitlines()
         t = np.array([float(r.split(",", 1)[0]) for r in rows])
-        noise = [r for r, ti in zip(rows, t, strict=True) if ti < t.min() + 10.0]
+        noise = [r for r, ti in zip(rows, t, strict=True) if ti < t.min() + 10.5]
         kept = [r for r, ti in zip(rows, t, strict=True) if ti >= t.min() + 30.0 - pre_trigger_s]
         (out / f"{csv.stem}{NOISE_SUFFIX}").write_text("\n".join([head, *noise]) + "\n")
         csv.write_text("\n".join([head, *kept]) + "\n")

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from pipeline import io
+from pipeline import contract, io
 from pipeline.units import NS_PER_S
 from protocol.wire import decode_payload
 from service.store.buildings import get_building
@@ -107,7 +107,7 @@ def _with_stored_noise(
     session: Session, recording: io.PhoneRecording, until_ns: int
 ) -> io.PhoneRecording:
     """``recording`` with the device's latest stored noise window that ends by ``until_ns``,
-    where it can stand for the recording's stillness (:func:`pipeline.io.noise_problem`)."""
+    where it can stand for the recording's stillness (:func:`pipeline.contract.noise_problems`)."""
     profile = noise_before(session, recording.device_id, int(until_ns))
     if profile is None:
         return recording
@@ -116,10 +116,12 @@ def _with_stored_noise(
     still = acc.astype(np.float64)
     time_s.setflags(write=False)
     still.setflags(write=False)
-    noise = io.NoiseRecording(time_s, still, f"stored noise window {profile.id}")
-    if io.noise_problem(noise, recording.time_s) is not None:
+    where = f"stored noise window {profile.id}"
+    if contract.noise_problems(
+        np.column_stack([time_s, still]), where, float(recording.time_s.min())
+    ):
         return recording
-    return replace(recording, noise=noise)
+    return replace(recording, noise=io.NoiseWindow(time_s, still, where))
 
 
 def devices_on_probation(
