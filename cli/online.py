@@ -12,6 +12,7 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from cli import offline
 from cli.common import CliError, read_json, write_atomic
 from cli.offline import cmd_simulate
 
@@ -131,17 +132,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from service.demo import run_demo
 
     def simulate(out: str) -> None:
+        # through `quaketag simulate`'s own parser, so its defaults hold here too
+        parser = argparse.ArgumentParser(prog="quaketag")
+        offline.add_commands(parser.add_subparsers(dest="command"))
+        building = resources.files("clients.sim") / "buildings" / "demo-4story.json"
         cmd_simulate(
-            argparse.Namespace(
-                ground_motion="stochastic:seed=7,pga_g=0.35,duration_s=25",
-                scale=1.0,
-                building=str(resources.files("clients.sim") / "buildings" / "demo-4story.json"),
-                phones=None,
-                phones_per_floor=3,
-                skip_floor=[],
-                seed=7,
-                out=out,
-                quiet=False,
+            parser.parse_args(
+                [
+                    "simulate",
+                    "--ground-motion",
+                    "stochastic:seed=7,pga_g=0.35,duration_s=25",
+                    "--building",
+                    str(building),
+                    "--phones-per-floor",
+                    "3",
+                    "--seed",
+                    "7",
+                    "--out",
+                    out,
+                ]
             )
         )
 
