@@ -99,8 +99,19 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_assess(args: argparse.Namespace) -> int:
+    from pipeline import contract
     from pipeline.chain import assess_folder
 
+    for meta in sorted(Path(args.folder).glob("*.json")):
+        if meta.name == contract.BUILDING_FILE or meta.name.endswith(contract.CALIBRATION_SUFFIX):
+            continue
+        try:
+            doc = json.loads(meta.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue  # the reader rejects that phone with the reason
+        problems = contract.orientation_problems(doc, meta.name) if isinstance(doc, dict) else []
+        if problems:
+            raise CliError(problems[0])
     overrides = read_json(args.config, "config file") if args.config else None
     result = assess_folder(args.folder, overrides)
     write_atomic(Path(args.out), json.dumps(result, indent=2) + "\n")

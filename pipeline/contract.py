@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,8 +69,8 @@ _METADATA_REQUIRED = {
 _METADATA_OPTIONAL = {
     "surface": str,
     "start_epoch_s": (int, float),
-    "heading_deg": (int, float),
-    "position_m": list,
+    "heading_deg": object,  # checked by orientation_problems
+    "position_m": object,
 }
 _BUILDING_REQUIRED = {"building_id": str, "story_heights_m": list, "structure_type": str}
 _BUILDING_OPTIONAL = {
@@ -170,6 +171,28 @@ def _check_azimuth(doc: dict, key: str, where: str, report: ValidationReport) ->
         report.problems.append(f"{where}: {key} {value!r} is not in [0, 360) degrees")
 
 
+def orientation_problems(doc: Mapping, where: str) -> list[str]:
+    """What is wrong with a phone's optional ``heading_deg`` (a number in [0, 360)) and
+    ``position_m`` (two finite numbers) in its metadata (CONTRACT §1); empty when nothing.
+    ``quaketag assess`` refuses a folder with any (the chain would place the phone wrong)."""
+    problems = []
+    if "heading_deg" in doc:
+        heading = doc["heading_deg"]
+        if not _has_type(heading, (int, float)):
+            problems.append(f"{where}: field 'heading_deg' has the wrong type ({heading!r})")
+        elif not 0.0 <= heading < 360.0:
+            problems.append(f"{where}: heading_deg {heading!r} is not in [0, 360) degrees")
+    if "position_m" in doc:
+        position = doc["position_m"]
+        if not isinstance(position, list):
+            problems.append(f"{where}: field 'position_m' has the wrong type ({position!r})")
+        elif not (len(position) == 2 and all(_has_type(v, (int, float)) for v in position)):
+            problems.append(
+                f"{where}: position_m {position!r} is not two finite numbers [x_m, y_m]"
+            )
+    return problems
+
+
 def validate_metadata(
     doc: object, where: str, *, n_stories: int | None = None, building_id: str | None = None
 ) -> ValidationReport:
@@ -191,14 +214,7 @@ def validate_metadata(
     rate = doc.get("nominal_rate_hz")
     if _is_number(rate) and rate <= 0:
         report.problems.append(f"{where}: nominal_rate_hz {rate} must be positive")
-    _check_azimuth(doc, "heading_deg", where, report)
-    position = doc.get("position_m")
-    if isinstance(position, list) and not (
-        len(position) == 2 and all(_is_number(v) and math.isfinite(v) for v in position)
-    ):
-        report.problems.append(
-            f"{where}: position_m {position!r} is not two finite numbers [x_m, y_m]"
-        )
+    report.problems.extend(orientation_problems(doc, where))
     if building_id is not None and doc.get("building_id") not in (None, building_id):
         report.problems.append(
             f"{where}: building_id {doc.get('building_id')!r} differs from building.json's "

@@ -243,3 +243,31 @@ def test_an_id_with_a_final_newline_is_refused(tmp_path):
     assert any("device_id 'p\\n' is not" in p for p in report.problems)
     assert contract.validate_building({**BUILDING, "building_id": "b17\n"}).problems
     assert not contract.validate_building(BUILDING).problems
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "needle"),
+    [("heading_deg", 400.0, "heading_deg 400.0"), ("position_m", ["a", 1], "position_m")],
+)
+def test_assess_refuses_a_phone_placed_impossibly_in_one_line(
+    tmp_path, capsys, field, value, needle
+):
+    import json
+
+    from cli.main import main
+
+    folder = tmp_path / "b1"
+    folder.mkdir()
+    (folder / "building.json").write_text(
+        json.dumps({"building_id": "b1", "story_heights_m": [3.5], "structure_type": "wood-frame"})
+    )
+    meta = {"device_id": "b1-f0-p1", "building_id": "b1", "floor": 0, "model": "galaxy-s7",
+            "nominal_rate_hz": 200.0, field: value}  # fmt: skip
+    (folder / "b1-f0-p1.json").write_text(json.dumps(meta))
+    (folder / "b1-f0-p1.csv").write_text("time_s,ax_mps2,ay_mps2,az_mps2\n1798761600.0,0,0,9.81\n")
+    out = tmp_path / "result.json"
+    assert main(["assess", str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "b1-f0-p1.json" in err
+    assert not out.exists()
+    assert any(needle in p for p in contract.validate_metadata(meta, "m.json").problems)
