@@ -233,28 +233,43 @@ def _prepass_ground(motion: GroundMotion) -> np.ndarray:
     return resample(padded, PREPASS_FS_HZ).values
 
 
-def find_scale(motion: GroundMotion, doc: dict, target_idr: float) -> tuple[float, list]:
-    """Scale factor whose building-only max peak IDR is within 8 % of the target.
+def secant_scale(max_idr_at, target_idr: float) -> tuple[float, list]:
+    """Scale factor whose max peak IDR ``max_idr_at(scale)`` is within 8 % of the target.
 
-    A secant on log(IDR) against log(scale), starting from the elastic slope 1.
-    Returns the scale and the (scale, max IDR) pairs tried.
+    A secant on log(IDR) against log(scale), starting from the elastic slope 1, at most
+    ``PREPASS_MAX_RUNS`` evaluations. Returns the best scale and the (scale, max IDR) pairs
+    tried.
     """
-    structure = building_model.building_from_json(doc)
-    ground = _prepass_ground(motion)
     tried: list[tuple[float, float]] = []
     scale, slope = 1.0, 1.0
     for _ in range(PREPASS_MAX_RUNS):
-        idr = building_model.simulate_building(structure, ground * scale, PREPASS_FS_HZ)
-        tried.append((scale, idr.max_peak_idr))
-        if abs(idr.max_peak_idr / target_idr - 1.0) <= PREPASS_TOLERANCE:
+        idr = max_idr_at(scale)
+        tried.append((scale, idr))
+        if abs(idr / target_idr - 1.0) <= PREPASS_TOLERANCE:
             break
         if len(tried) >= 2:
             (s0, d0), (s1, d1) = tried[-2], tried[-1]
             if s0 != s1 and d0 != d1:
                 slope = float(np.clip(math.log(d1 / d0) / math.log(s1 / s0), 0.5, 3.0))
-        scale *= (target_idr / idr.max_peak_idr) ** (1.0 / slope)
+        scale *= (target_idr / idr) ** (1.0 / slope)
     best = min(tried, key=lambda p: abs(math.log(p[1] / target_idr)))
     return best[0], tried
+
+
+def find_scale(motion: GroundMotion, doc: dict, target_idr: float) -> tuple[float, list]:
+    """Scale factor whose building-only max peak IDR is within 8 % of the target
+    (:func:`secant_scale` on the building alone at 200 Hz).
+
+    Returns the scale and the (scale, max IDR) pairs tried.
+    """
+    structure = building_model.building_from_json(doc)
+    ground = _prepass_ground(motion)
+    return secant_scale(
+        lambda scale: (
+            building_model.simulate_building(structure, ground * scale, PREPASS_FS_HZ).max_peak_idr
+        ),
+        target_idr,
+    )
 
 
 def generate_one(job: tuple[ScenarioSpec, str, str]) -> dict:
@@ -268,9 +283,6 @@ def generate_one(job: tuple[ScenarioSpec, str, str]) -> dict:
     scen = sim_scenario.simulate_scenario(
         motion.scaled(scale), doc, phones_for(spec), seed=spec.seed
     )
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    sim_scenario.write_scenario(scen, tmp)
     meta = {
         "spec": asdict(spec),
         "scale": scale,
@@ -278,10 +290,19 @@ def generate_one(job: tuple[ScenarioSpec, str, str]) -> dict:
         "pga_m_s2": motion.peak * scale,
         "generation_s": round(time.perf_counter() - started, 1),
     }
+    write_cached(scen, out, meta)
+    return {"name": spec.name, "generation_s": meta["generation_s"]}
+
+
+def write_cached(scen: sim_scenario.Scenario, out: Path, meta: dict) -> None:
+    """Write a scenario and its ``bench_scenario.json`` into ``out`` (atomic rename: a folder
+    with ``bench_scenario.json`` is always complete)."""
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    sim_scenario.write_scenario(scen, tmp)
     (tmp / "bench_scenario.json").write_text(json.dumps(meta, indent=2) + "\n")
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
-    return {"name": spec.name, "generation_s": meta["generation_s"]}
 
 
 CALIBRATION_S = 10.0
@@ -341,20 +362,33 @@ def calibrated_copy(folder: Path) -> Path:
 
 
 def ensure_generated(
-    specs: list[ScenarioSpec], gm_dir: Path, *, regenerate: bool, processes: int
+    specs: list[ScenarioSpec],
+    gm_dir: Path,
+    *,
+    regenerate: bool,
+    processes: int,
+    cache_dir: Path | None = None,
+    key=cache_key,
+    worker=generate_one,
 ) -> dict[str, Path]:
-    """Cache folders of every spec, generating the missing ones in ``processes`` workers."""
-    folders = {s.name: CACHE_DIR / f"{s.name}-{cache_key(s, gm_dir)}" for s in specs}
+    """Cache folders of every spec, generating the missing ones in ``processes`` workers.
+
+    ``cache_dir`` (default ``CACHE_DIR``), ``key(spec, gm_dir)`` and ``worker((spec, gm_dir,
+    folder))`` (a module-level function: the workers are spawned) let another bench keep its
+    own scenarios the same way (bench/assess2d.py).
+    """
+    cache_dir = CACHE_DIR if cache_dir is None else cache_dir
+    folders = {s.name: cache_dir / f"{s.name}-{key(s, gm_dir)}" for s in specs}
     todo = [
         s for s in specs if regenerate or not (folders[s.name] / "bench_scenario.json").is_file()
     ]
     if todo:
-        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        cache_dir.mkdir(parents=True, exist_ok=True)
         print(f"generating {len(todo)} scenario(s) with {processes} process(es) ...", flush=True)
         jobs = [(s, str(gm_dir), str(folders[s.name])) for s in todo]
         started = time.perf_counter()
         with _pool(processes) as pool:
-            for done in pool.imap_unordered(generate_one, jobs):
+            for done in pool.imap_unordered(worker, jobs):
                 print(f"  {done['name']}: {done['generation_s']:.0f} s", flush=True)
         print(f"generated in {time.perf_counter() - started:.0f} s", flush=True)
     return folders
