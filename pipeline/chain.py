@@ -38,21 +38,25 @@ import numpy as np
 
 from pipeline import consensus, drift, io, provenance, slip
 from pipeline.config import ChainConfig, chain_config
-from pipeline.displacement import Integration, floor_displacements, highpass_corner
+from pipeline.displacement import Integration, floor_displacements, integration_plan
 from pipeline.floors import (
     Columns,
     FloorRecords,
     NoShaking,
+    coverage,
     floor_consensus,
-    floor_coverage,
-    fuse_and_bridge,
-    fused_stillness,
+    fuse_and_bridge_axes,
     shaking_window,
-    still_records,
 )
-from pipeline.height_filter import HeightFilter, fit_for_floors
 from pipeline.integrate import ShakingWindow
-from pipeline.preprocess import PhoneRejected, already_denoised, denoise_phone, own_grid
+from pipeline.orient import Alignment, level_grid, orient_phones, turned
+from pipeline.preprocess import (
+    PhoneRejected,
+    PreparedPhone,
+    already_denoised,
+    denoise_phone,
+    own_grid,
+)
 from pipeline.state import PhoneState
 from pipeline.tagging import contested_floors, drift_limits, placard
 from pipeline.timebase.clocks import reanchor_floors, synchronise
@@ -82,15 +86,36 @@ class Building:
         return self.heights_m.size + 1
 
 
+class NoPhones(Exception):
+    """No phone is left live (every one rejected, ``phones`` says why)."""
+
+    def __init__(self, phones: list[PhoneState]):
+        super().__init__("no usable phones")
+        self.phones = phones
+
+
 @dataclass(frozen=True)
 class Stage:
-    """The live phones aligned on the building grid: their columns (``members``: the index
-    in the building's phones of each column), the floor records and the shaking window."""
+    """The live phones aligned on the building grid, along each building axis the chain
+    uses (x, then y): their columns (``members``: the index in the building's phones of
+    each column; the masks are the same on every axis), the floor records, and the
+    shaking window (the span of every axis's)."""
 
     members: tuple[int, ...]
-    columns: Columns
-    records: FloorRecords
+    columns: tuple[Columns, ...]
+    records: tuple[FloorRecords, ...]
     window: ShakingWindow
+
+    @property
+    def lead(self) -> int:
+        """The axis the building shook most along (the fused floors' energy in the window)."""
+        w = slice(self.window.start, self.window.end)
+        energy = [float(np.nansum(r.acc_m_s2[w] ** 2)) for r in self.records]
+        return int(np.argmax(energy))
+
+    def with_usable(self, usable: np.ndarray, records: tuple[FloorRecords, ...]) -> Stage:
+        columns = tuple(replace(c, usable=usable) for c in self.columns)
+        return replace(self, columns=columns, records=records)
 
 
 def assess_folder(folder: str | Path, config: dict | ChainConfig | None = None) -> dict:
@@ -138,50 +163,52 @@ def assess(
     if not any(p.live for p in phones):
         rejected = provenance.rejections(phones, unreadable)
         return provenance.unknown_result(meta, config_doc, rejected, "no usable phones")
+    axes = (0,) if cfg.orient.horizontal == "x" else (0, 1)
     try:
-        phones, stage = _align_until_stable(phones, building, cfg, clock)
+        phones, stage, alignment = _align_until_stable(phones, building, meta, cfg, clock)
         with clock("sync"):
+            lead = stage.lead
             retimed = modal_retime(
-                stage.columns, stage.records, stage.window, building.n_floors, cfg
+                stage.columns[lead], stage.records[lead], stage.window, building.n_floors, cfg
             )
         phones = _apply_modal_delays(phones, retimed.delays_s)
         if retimed.applied:
-            phones, stage = _align(phones, building, cfg, clock, resync=False)
+            phones, stage = _align(phones, building, cfg, clock, axes, resync=False)
     except NoShaking:
         rejected = provenance.rejections(phones, unreadable)
         return provenance.unknown_result(meta, config_doc, rejected, "no shaking found")
+    except NoPhones as gone:
+        rejected = provenance.rejections(gone.phones, unreadable)
+        return provenance.unknown_result(meta, config_doc, rejected, "no usable phones")
     phones, stage = _refuse_unusable(phones, stage, building, cfg, clock)
 
-    window, records, fs = stage.window, stage.records, building.fs
-    floor_info, measured = floor_coverage(
-        records, stage.columns.has_phones(building.n_floors), window, cfg.drift
-    )
+    window, fs = stage.window, building.fs
     with clock("integrate"):
-        still = still_records(records.acc_m_s2, window)
-        if still.shape[0] < (cfg.pre_event.end_s - cfg.pre_event.start_s) * fs:
-            # the records start shaking (uploads from the phones' triggers): noise windows
-            still = fused_stillness(
-                [_still_x(phones[i]) for i in stage.members], stage.columns, building.n_floors
-            )
-        corner = None
-        if measured.any():
-            corner = highpass_corner(
-                records.acc_m_s2[:, measured], still[:, measured], window, fs, cfg.integrate
-            )
-        plan = Integration(fs, window, building.heights_m, corner, cfg.drift, still)
-        plan = replace(plan, height=_height_filter(records.acc_m_s2, measured, plan))
-        filled, restored = floor_displacements(records.acc_m_s2, measured, plan, floor_info)
+        has_phones = stage.columns[0].has_phones(building.n_floors)
+        floor_info, measured = coverage(stage.records, has_phones, stage.window, cfg.drift)
+        plans = [_plan(phones, stage, a, measured, building, cfg) for a in range(len(axes))]
+        done = [
+            floor_displacements(r.acc_m_s2, measured, p, floor_info if a == 0 else None)
+            for a, (r, p) in enumerate(zip(stage.records, plans, strict=True))
+        ]
     with clock("drift"):
-        idr = drift.story_drift_ratios(filled.disp_m, building.heights_m)
-        peak = drift.peak_abs(idr)
-        band_plan = replace(plan, like=restored)
+        idr = [drift.story_drift_ratios(filled.disp_m, building.heights_m) for filled, _ in done]
+        peak = drift.peak_length(idr)
+        band_plans = [
+            replace(p, like=restored) for p, (_, restored) in zip(plans, done, strict=True)
+        ]
+        accs = [r.acc_m_s2 for r in stage.records]
         shares = np.array([phones[i].outvoted_share for i in stage.members])
-        band = bootstrap_band(stage.columns, shares, measured, band_plan, cfg)
-        band = widen_for_corner(band, peak, records.acc_m_s2, measured, band_plan, cfg)
-        peak = peak - noise_peak_bias(idr, measured, plan)
+        band = bootstrap_band(stage.columns, shares, measured, band_plans, cfg)
+        band = widen_for_corner(band, peak, accs, measured, band_plans, cfg)
+        peak = peak - noise_peak_bias(idr, measured, plans)
         band = with_model_error(band, peak, cfg.drift)
-        band = with_restoration_error(band, peak, restored, limits["yellow"], cfg.drift)
+        applied = _restored_anywhere([restored for _, restored in done])
+        band = with_restoration_error(band, peak, applied, limits["yellow"], cfg.drift)
+        filled = done[0][0]
         stories = provenance.stories(peak, band, drift.story_sources(filled.floor_source))
+        if alignment is not None and alignment.frame == "building-axes":
+            provenance.add_axes(stories, [drift.peak_abs(x) for x in idr])
         contested = contested_floors(
             ((p.floor, p.outvoted_share) for p in phones),
             min_phones=cfg.tag.contested_min_phones,
@@ -189,7 +216,7 @@ def assess(
         )
         posted = placard(stories, meta.structure_type, cfg.tag.limits, contested)
 
-    grid_start = building.epoch_s + stage.columns.t0_s
+    grid_start = building.epoch_s + stage.columns[0].t0_s
     t_start, t_end = grid_start + window.start / fs, grid_start + window.end / fs
     rejected = provenance.rejections(phones, unreadable)
     result = {
@@ -198,7 +225,9 @@ def assess(
         "tag": posted.tag,
         "max_peak_idr": posted.max_peak_idr,
         "stories": stories,
-        "floors": provenance.floors(phones, rejected, filled.disp_m, building.n_floors),
+        "floors": provenance.floors(
+            phones, rejected, [f.disp_m for f, _ in done], building.n_floors
+        ),
         "provenance": {
             "config": config_doc,
             "tag_reason": posted.reason,
@@ -207,10 +236,9 @@ def assess(
                 "end": iso_utc(t_end),
                 "duration_s": round(window.duration_s, 3),
             },
+            "orientation": None if alignment is None else alignment.provenance(),
             "modal_sync": retimed.info,
-            "highpass_corner_hz": None if corner is None else round(corner, 4),
-            "height_filter": None if plan.height is None else plan.height.provenance(),
-            "low_band_restored": provenance.restoration(restored),
+            **provenance.per_axis(plans, [restored for _, restored in done]),
             "phones": [provenance.phone(p) for p in phones],
             "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
             "floors": floor_info,
@@ -218,7 +246,8 @@ def assess(
         },
     }
     if keep_records:
-        has_phones = stage.columns.has_phones(building.n_floors)
+        records = stage.records[0]
+        has_phones = stage.columns[0].has_phones(building.n_floors)
         result["records"] = {
             "starttime_s": grid_start,
             "fs_hz": fs,
@@ -231,6 +260,15 @@ def assess(
             "floor_disp_m": {f: filled.disp_m[:, f].copy() for f in range(building.n_floors)},
             "floor_source": dict(enumerate(filled.floor_source)),
         }
+        if len(axes) > 1:  # the same along the building's y axis
+            result["records"]["floor_acc_y_m_s2"] = {
+                f: stage.records[1].acc_m_s2[:, f].copy()
+                for f in range(building.n_floors)
+                if has_phones[f]
+            }
+            result["records"]["floor_disp_y_m"] = {
+                f: done[1][0].disp_m[:, f].copy() for f in range(building.n_floors)
+            }
     return result
 
 
@@ -243,7 +281,13 @@ def _stamps(p: PhoneState, building: Building, cfg: ChainConfig) -> PhoneState:
         grid = own_grid(p.recording, fs_hz=building.fs, epoch_s=building.epoch_s, cfg=cfg)
     except PhoneRejected as exc:
         return replace(p, reject_reason=str(exc))
-    return replace(p, grid=grid)
+    if cfg.orient.horizontal == "x":
+        return replace(p, grid=grid)
+    try:
+        leveled = level_grid(grid)
+    except ValueError as exc:
+        return replace(p, grid=grid, reject_reason=f"cannot be leveled: {exc}")
+    return replace(p, grid=leveled.grid, leveling=leveled.leveling, moved=leveled.moved)
 
 
 def _denoise(p: PhoneState, cfg: ChainConfig) -> PhoneState:
@@ -282,14 +326,59 @@ def _detect_slip(phones: list[PhoneState], cfg: ChainConfig) -> list[PhoneState]
     return out
 
 
+def _orient(
+    phones: list[PhoneState], building: Building, meta: io.Building, cfg: ChainConfig
+) -> tuple[list[PhoneState], Alignment | None]:
+    """Every live phone's heading in one building frame (:func:`pipeline.orient.orient_phones`)
+    where ``orient.horizontal`` is "both"; a phone without a usable heading leaves with the
+    reason (and is tried again the next round). None for the alignment along x alone."""
+    if cfg.orient.horizontal == "x":
+        return phones, None
+    # a phone left out for its heading is placed again: its floor mates may have changed
+    live = [i for i, p in enumerate(phones) if p.live or _heading_rejected(p)]
+    orientations, alignment = orient_phones(
+        [phones[i].prepared for i in live],
+        [phones[i].leveling for i in live],
+        [phones[i].device_id for i in live],
+        [phones[i].floor for i in live],
+        [phones[i].slip.mask for i in live],
+        [phones[i].recording.metadata.heading_deg for i in live],
+        meta.axes_azimuth_deg,
+        building.fs,
+        cfg,
+    )
+    out = list(phones)
+    for i, o in zip(live, orientations, strict=True):
+        out[i] = replace(phones[i], orientation=o, reject_reason=o.reason)
+    return out, alignment
+
+
+def _heading_rejected(p: PhoneState) -> bool:
+    o = p.orientation
+    return o is not None and o.reason is not None and p.reject_reason == o.reason
+
+
+def _view(p: PhoneState, axis: int) -> PreparedPhone:
+    """The phone's record through step 1 with the building ``axis`` (0: x, 1: y) as its
+    column 0: turned by its heading (less a quarter turn for y)."""
+    heading = 0.0 if p.orientation is None else p.orientation.heading_rad
+    return turned(p.prepared, heading - axis * math.pi / 2)
+
+
 def _align_until_stable(
-    phones: list[PhoneState], building: Building, cfg: ChainConfig, clock: provenance.StepClock
-) -> tuple[list[PhoneState], Stage]:
-    """Steps 2 and 4 until no phone is outvoted by its floor mates through much of the
-    shaking (:func:`_outvoted`): each round sends the dissenters away, their clocks' pull
-    on the sync included, and aligns the rest again."""
-    phones, stage = _align(phones, building, cfg, clock, resync=True)
-    while outvoted := _outvoted(phones, stage, cfg):
+    phones: list[PhoneState],
+    building: Building,
+    meta: io.Building,
+    cfg: ChainConfig,
+    clock: provenance.StepClock,
+) -> tuple[list[PhoneState], Stage, Alignment | None]:
+    """The orientation and steps 2 and 4 until no phone is outvoted by its floor mates
+    through much of the shaking (:func:`_outvoted`): each round sends the dissenters away,
+    their pull on the headings and the sync included, and aligns the rest again.
+    :class:`NoPhones` when the orientation leaves none."""
+    axes = (0,) if cfg.orient.horizontal == "x" else (0, 1)
+    outvoted: list[int] = []
+    while True:
         phones = list(phones)
         for i in outvoted:
             phones[i] = replace(
@@ -298,8 +387,14 @@ def _align_until_stable(
                 "of the shaking: not measuring the floor (sliding unnoticed, or not a phone "
                 "on it)",
             )
-        phones, stage = _align(phones, building, cfg, clock, resync=True)
-    return phones, stage
+        with clock("orient"):
+            phones, alignment = _orient(phones, building, meta, cfg)
+        if not any(p.live for p in phones):
+            raise NoPhones(phones)
+        phones, stage = _align(phones, building, cfg, clock, axes, resync=True)
+        outvoted = _outvoted(phones, stage, cfg)
+        if not outvoted:
+            return phones, stage, alignment
 
 
 def _align(
@@ -307,46 +402,61 @@ def _align(
     building: Building,
     cfg: ChainConfig,
     clock: provenance.StepClock,
+    axes: tuple[int, ...],
     *,
     resync: bool,
 ) -> tuple[list[PhoneState], Stage]:
-    """The live phones on one grid: clock offsets (step 2, when ``resync``; else the current
-    ones), the floor consensus, fusion and bridge (step 4) and the shaking window; each
-    phone's outvoted shares noted. :class:`NoShaking` when there is none."""
+    """The live phones on one grid: clock offsets (step 2, when ``resync``, along the axis
+    the phones shook most along; else the current ones), then along every building axis
+    in ``axes`` the floor consensus (a sample outvoted along any axis is dropped from all),
+    fusion and bridge (step 4) and the shaking window; each phone's outvoted shares
+    noted. :class:`NoShaking` when there is none."""
     members = tuple(i for i, p in enumerate(phones) if p.live)
     live = [phones[i] for i in members]
     floors = [p.floor for p in live]
     fs = building.fs
+    views = [[_view(p, a) for p in live] for a in axes]
     with clock("sync"):
         if resync:
             masks = [p.slip.mask for p in live]
-            clocks = synchronise([p.prepared for p in live], floors, masks, fs, cfg)
+            along = views[_most_shaken(views)]
+            clocks = synchronise(along, floors, masks, fs, cfg)
             live = [replace(p, clock=c) for p, c in zip(live, reanchor_floors(floors, clocks, cfg),
                                                        strict=True)]  # fmt: skip
         t0, n = building_grid([(p.prepared, p.clock) for p in live], fs)
-        cols = [to_building_grid(p.prepared, p.clock, p.slip.mask, t0, n, fs, cfg) for p in live]
-    acc = np.column_stack([c.acc_m_s2 for c in cols])
-    sliding = np.column_stack([c.sliding for c in cols])
-    usable = np.column_stack([c.valid for c in cols]) & ~sliding
+        grids = [
+            [to_building_grid(v, p.clock, p.slip.mask, t0, n, fs, cfg) for v, p in zip(view, live,
+                                                                                  strict=True)]
+            for view in views
+        ]  # fmt: skip
+    first = grids[0]
+    sliding = np.column_stack([c.sliding for c in first])
+    usable = np.column_stack([c.valid for c in first]) & ~sliding
     floor_of = np.array(floors)
-    noise_var = np.array([c.noise_var for c in cols])
     with clock("fuse"):
-        bad = floor_consensus(acc, usable, floor_of, noise_var, fs, cfg)
-        columns = Columns(
-            t0_s=t0,
-            fs=fs,
-            acc_m_s2=acc,
-            usable=usable & ~bad,
-            sliding=sliding,
-            floors=floor_of,
-            noise_var=noise_var,
-            offset_sd_s=np.array([p.clock.offset_sd_s for p in live]),
-            outvoted=bad,
-            from_trigger=np.array([p.prepared.grid.pre_event is None for p in live]),
+        accs = [np.column_stack([c.acc_m_s2 for c in cols]) for cols in grids]
+        noise = [np.array([c.noise_var for c in cols]) for cols in grids]
+        bad = np.zeros_like(usable)
+        for acc, noise_var in zip(accs, noise, strict=True):
+            bad |= floor_consensus(acc, usable, floor_of, noise_var, fs, cfg)
+        columns = tuple(
+            Columns(
+                t0_s=t0,
+                fs=fs,
+                acc_m_s2=acc,
+                usable=usable & ~bad,
+                sliding=sliding,
+                floors=floor_of,
+                noise_var=noise_var,
+                offset_sd_s=np.array([p.clock.offset_sd_s for p in live]),
+                outvoted=bad,
+                from_trigger=np.array([p.prepared.grid.pre_event is None for p in live]),
+            )
+            for acc, noise_var in zip(accs, noise, strict=True)
         )
-        records = fuse_and_bridge(columns, building.n_floors, building.heights_m, cfg)
+        records = fuse_and_bridge_axes(columns, building.n_floors, building.heights_m, cfg)
     with clock("integrate"):
-        window = shaking_window(columns, records, building.n_floors)
+        window = _span(columns, records, building.n_floors)
     out = list(phones)
     for j, (i, p) in enumerate(zip(members, live, strict=True)):
         out[i] = replace(
@@ -355,6 +465,33 @@ def _align(
             outvoted_share=float(bad[window.start : window.end, j].mean()),
         )
     return out, Stage(members, columns, records, window)
+
+
+def _most_shaken(views: list[list[PreparedPhone]]) -> int:
+    """The axis whose phones' denoised records hold the most energy (the sync's input)."""
+    if len(views) == 1:
+        return 0
+    energy = [
+        sum(float(np.nansum((v.denoised_m_s2[:, 0] - v.grid.pre_mean_m_s2[0]) ** 2)) for v in view)
+        for view in views
+    ]
+    return int(np.argmax(energy))
+
+
+def _span(
+    columns: tuple[Columns, ...], records: tuple[FloorRecords, ...], n_floors: int
+) -> ShakingWindow:
+    """The shaking window covering every axis's (:func:`pipeline.floors.shaking_window`);
+    :class:`NoShaking` when no axis has one."""
+    found, why = [], None
+    for c, r in zip(columns, records, strict=True):
+        try:
+            found.append(shaking_window(c, r, n_floors))
+        except NoShaking as exc:
+            why = exc
+    if not found:
+        raise why
+    return ShakingWindow(min(w.start for w in found), max(w.end for w in found), found[0].fs)
 
 
 def _outvoted(phones: list[PhoneState], stage: Stage, cfg: ChainConfig) -> list[int]:
@@ -390,45 +527,50 @@ def _refuse_unusable(
     """Reject the phones with under ``drift.min_usable_fraction`` of the shaking usable and
     fuse again without them (their columns stay, unusable, for the band's draws)."""
     w = slice(stage.window.start, stage.window.end)
-    usable_w = stage.columns.usable[w]
+    first = stage.columns[0]
+    usable_w = first.usable[w]
     out, dropped = list(phones), []
     for j, i in enumerate(stage.members):
         frac = float(usable_w[:, j].mean())
         out[i] = replace(out[i], usable_fraction_in_window=round(frac, 4))
         if frac < cfg.drift.min_usable_fraction:
-            sliding = stage.columns.sliding[w, j].mean() > 0.5
+            sliding = first.sliding[w, j].mean() > 0.5
             reason = "sliding" if sliding else "no usable data during the shaking"
             out[i] = replace(out[i], reject_reason=reason)
             dropped.append(j)
     if not dropped:
         return out, stage
     # a rejected phone must not feed the floor at all: fuse and bridge again without it
-    usable = stage.columns.usable.copy()
+    usable = first.usable.copy()
     usable[:, dropped] = False
-    columns = replace(stage.columns, usable=usable)
     with clock("fuse"):
-        records = fuse_and_bridge(columns, building.n_floors, building.heights_m, cfg)
-    return out, replace(stage, columns=columns, records=records)
+        columns = tuple(replace(c, usable=usable) for c in stage.columns)
+        records = fuse_and_bridge_axes(columns, building.n_floors, building.heights_m, cfg)
+    return out, stage.with_usable(usable, records)
 
 
-def _still_x(p: PhoneState) -> np.ndarray:
-    """The phone's still x samples through step 1, less their mean (m/s^2)."""
-    return p.prepared.still_denoised_m_s2[:, 0] - p.prepared.grid.pre_mean_m_s2[0]
+def _plan(
+    phones: list[PhoneState],
+    stage: Stage,
+    axis: int,
+    measured: np.ndarray,
+    building: Building,
+    cfg: ChainConfig,
+) -> Integration:
+    """How steps 5-6 integrate the floors along ``axis`` (:func:`integration_plan`)."""
+    stills = [_still(_view(phones[i], axis)) for i in stage.members]
+    return integration_plan(
+        stage.records[axis].acc_m_s2, stills, stage.columns[axis], measured, stage.window,
+        building.heights_m, cfg,
+    )  # fmt: skip
 
 
-def _height_filter(
-    floor_acc: np.ndarray, measured: np.ndarray, plan: Integration
-) -> HeightFilter | None:
-    """Step 6a where ``drift.height_filter`` is on and there is a corner
-    (:func:`pipeline.height_filter.fit_for_floors`)."""
-    if plan.corner_hz is None or not plan.settings.height_filter:
-        return None
-    return fit_for_floors(
-        floor_acc,
-        plan.still_acc_m_s2,
-        measured,
-        plan.window,
-        plan.fs,
-        plan.corner_hz,
-        seed=plan.settings.band_seed,
-    )
+def _restored_anywhere(restored: list) -> np.ndarray | None:
+    """(stories,) the stories step 5b restored along any axis; None where it restored none."""
+    applied = [r.applied for r in restored if r is not None]
+    return None if not applied else np.logical_or.reduce(applied)
+
+
+def _still(phone: PreparedPhone) -> np.ndarray:
+    """The phone's still column-0 samples through step 1, less their mean (m/s^2)."""
+    return phone.still_denoised_m_s2[:, 0] - phone.grid.pre_mean_m_s2[0]

@@ -27,7 +27,7 @@ from typing import Any
 from pipeline import bridge, consensus, fusion, shear
 from pipeline.tagging import DEFAULT_DRIFT_LIMITS
 
-CONFIG_VERSION = 10
+CONFIG_VERSION = 11
 """Version of :data:`STEPS`' parameters and of the chain they drive."""
 
 OLDEST_REPLAYABLE_VERSION = 7
@@ -121,6 +121,31 @@ class SlipSettings:
         slip.slip_method(self.method)
         _check(_number(self.fusion_dilation_s) and self.fusion_dilation_s >= 0, "slip",
                "fusion_dilation_s", "a number >= 0", self.fusion_dilation_s)  # fmt: skip
+
+
+HORIZONTAL_MODES = ("both", "x")
+
+
+@dataclass(frozen=True)
+class OrientSettings:
+    """The orientation step (:mod:`pipeline.orient`): which horizontal axes the chain uses.
+
+    ``horizontal`` "both": every phone leveled and turned into one building frame, the
+    drift a horizontal vector (CONTRACT v2); "x": each phone's x axis taken as lying
+    along one building axis, the only one used (CONTRACT v1's promise, the chain before
+    v11). ``compass_sd_deg``: a phone compass's error indoors (its ``heading_deg`` is
+    only a prior). ``max_heading_sd_deg``: a phone whose heading is less certain than
+    this is rejected with the reason."""
+
+    horizontal: str = "both"
+    compass_sd_deg: float = 30.0
+    max_heading_sd_deg: float = 10.0
+
+    def check(self) -> None:
+        _check(self.horizontal in HORIZONTAL_MODES, "orient", "horizontal",
+               f"one of {HORIZONTAL_MODES}", self.horizontal)  # fmt: skip
+        _positive("orient", "compass_sd_deg", self.compass_sd_deg)
+        _positive("orient", "max_heading_sd_deg", self.max_heading_sd_deg)
 
 
 SYNC_METHODS = ("subspace", "mdtw")
@@ -267,6 +292,7 @@ STEPS: dict[str, type] = {
     "pre_event": PreEventSettings,
     "denoise": DenoiseSettings,
     "slip": SlipSettings,
+    "orient": OrientSettings,
     "sync": SyncSettings,
     "consensus": consensus.ConsensusParams,
     "fuse": FuseSettings,
@@ -286,6 +312,7 @@ class ChainConfig:
     pre_event: PreEventSettings = field(default_factory=PreEventSettings)
     denoise: DenoiseSettings = field(default_factory=DenoiseSettings)
     slip: SlipSettings = field(default_factory=SlipSettings)
+    orient: OrientSettings = field(default_factory=OrientSettings)
     sync: SyncSettings = field(default_factory=SyncSettings)
     consensus: consensus.ConsensusParams = field(default_factory=consensus.ConsensusParams)
     fuse: FuseSettings = field(default_factory=FuseSettings)
@@ -370,7 +397,17 @@ def _to_v10(doc: dict) -> None:
     doc.setdefault("sync", {}).setdefault("method", "subspace")
 
 
-MIGRATIONS: dict[int, Callable[[dict], None]] = {8: _to_v8, 9: _to_v9, 10: _to_v10}
+def _to_v11(doc: dict) -> None:
+    # v11 turned every phone into the building frame and used both horizontal axes
+    doc.setdefault("orient", {}).setdefault("horizontal", "x")
+
+
+MIGRATIONS: dict[int, Callable[[dict], None]] = {
+    8: _to_v8,
+    9: _to_v9,
+    10: _to_v10,
+    11: _to_v11,
+}
 """Target version -> the change that lifts a config of the version before it."""
 
 

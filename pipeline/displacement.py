@@ -9,13 +9,15 @@ for the estimate, so the band's recomputations (:mod:`pipeline.uncertainty`) mak
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from pipeline import drift, integrate, shear
-from pipeline.config import DriftSettings, IntegrateSettings
-from pipeline.height_filter import HeightFilter
+from pipeline.config import ChainConfig, DriftSettings, IntegrateSettings
+from pipeline.floors import Columns, fused_stillness, still_records
+from pipeline.height_filter import HeightFilter, fit_for_floors
 
 
 @dataclass(frozen=True)
@@ -100,10 +102,20 @@ def floor_displacements(
     return drift.FloorDisplacements(disp_m=moved, floor_source=filled.floor_source), restored
 
 
-def peak_story_drift(floor_acc: np.ndarray, measured: np.ndarray, plan: Integration) -> np.ndarray:
-    """(stories,) peak |IDR| of :func:`floor_displacements`."""
+def story_drift(floor_acc: np.ndarray, measured: np.ndarray, plan: Integration) -> np.ndarray:
+    """(samples, stories) IDR of :func:`floor_displacements` over the window."""
     filled, _ = floor_displacements(floor_acc, measured, plan)
-    return drift.peak_abs(drift.story_drift_ratios(filled.disp_m, plan.heights_m))
+    return drift.story_drift_ratios(filled.disp_m, plan.heights_m)
+
+
+def peak_story_drift(
+    floor_acc: Sequence[np.ndarray], measured: np.ndarray, plans: Sequence[Integration]
+) -> np.ndarray:
+    """(stories,) peak length of the IDR vector, one component per building axis
+    (``floor_acc`` and ``plans`` one per axis; one axis: peak |IDR|)."""
+    return drift.peak_length(
+        [story_drift(a, measured, p) for a, p in zip(floor_acc, plans, strict=True)]
+    )
 
 
 def highpass_corner(
@@ -138,3 +150,48 @@ def highpass_corner(
     w = slice(window.start, window.end)
     f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)
     return float(min(corner, settings.corner_cap_f1_fraction * f1))
+
+
+def integration_plan(
+    floor_acc: np.ndarray,
+    phone_still: list[np.ndarray],
+    columns: Columns,
+    measured: np.ndarray,
+    window: integrate.ShakingWindow,
+    heights_m: np.ndarray,
+    cfg: ChainConfig,
+) -> Integration:
+    """How steps 5-6 integrate one axis's fused floors ``floor_acc`` (n, n_floors): their
+    stillness (the records before the window, or, where the records start shaking, the
+    phones' own still samples ``phone_still`` fused, :func:`pipeline.floors.fused_stillness`),
+    the high-pass corner and step 6a's filter."""
+    fs = columns.fs
+    still = still_records(floor_acc, window)
+    if still.shape[0] < (cfg.pre_event.end_s - cfg.pre_event.start_s) * fs:
+        # the records start shaking (uploads from the phones' triggers): noise windows
+        still = fused_stillness(phone_still, columns, measured.size)
+    corner = None
+    if measured.any():
+        corner = highpass_corner(
+            floor_acc[:, measured], still[:, measured], window, fs, cfg.integrate
+        )
+    plan = Integration(fs, window, heights_m, corner, cfg.drift, still)
+    return replace(plan, height=_height_filter(floor_acc, measured, plan))
+
+
+def _height_filter(
+    floor_acc: np.ndarray, measured: np.ndarray, plan: Integration
+) -> HeightFilter | None:
+    """Step 6a where ``drift.height_filter`` is on and there is a corner
+    (:func:`pipeline.height_filter.fit_for_floors`)."""
+    if plan.corner_hz is None or not plan.settings.height_filter:
+        return None
+    return fit_for_floors(
+        floor_acc,
+        plan.still_acc_m_s2,
+        measured,
+        plan.window,
+        plan.fs,
+        plan.corner_hz,
+        seed=plan.settings.band_seed,
+    )

@@ -14,6 +14,7 @@ is guesswork, so those floors, and every story touching them, stay unknown.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,17 @@ def story_sources(floor_source: tuple[str, ...]) -> tuple[str, ...]:
         else:
             out.append(INTERPOLATED)
     return tuple(out)
+
+
+def peak_length(components: Sequence[np.ndarray]) -> np.ndarray:
+    """Peak over time (axis 0) of the length of a vector given by its ``components`` (each
+    (n, k) or (n,)): for one component :func:`peak_abs`; NaN where a column is all NaN in
+    every component."""
+    if len(components) == 1:
+        return peak_abs(components[0])
+    stacked = np.stack([np.asarray(c, dtype=float) for c in components])
+    length = np.sqrt(np.sum(np.nan_to_num(stacked, nan=0.0) ** 2, axis=0))
+    return np.where(np.all(np.isnan(stacked), axis=(0, 1)), np.nan, np.max(length, axis=0))
 
 
 def peak_abs(x: np.ndarray) -> np.ndarray:

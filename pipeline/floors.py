@@ -99,14 +99,44 @@ def fuse_and_bridge(
 ) -> FloorRecords:
     """Step 4 and the bridge: every floor's fused record, bridged through its slip runs,
     shaped there by its neighbours' motion (:func:`bridge.height_base`)."""
+    return fuse_and_bridge_axes((columns,), n_floors, heights_m, cfg)[0]
+
+
+def fuse_and_bridge_axes(
+    axes: tuple[Columns, ...], n_floors: int, heights_m: np.ndarray, cfg: ChainConfig
+) -> tuple[FloorRecords, ...]:
+    """:func:`fuse_and_bridge` along each building axis (``axes``: the phones' columns along
+    each, masks alike). The axes are fused in one filter, each floor and axis its own state:
+    the states do not interact (:mod:`pipeline.fusion`), so this is each axis's fusion."""
     fused = fusion.fuse_floors(
-        columns.acc_m_s2,
-        columns.usable,
-        columns.floors,
-        columns.noise_var,
-        n_floors,
+        np.hstack([c.acc_m_s2 for c in axes]),
+        np.hstack([c.usable for c in axes]),
+        np.concatenate([c.floors + a * n_floors for a, c in enumerate(axes)]),
+        np.concatenate([c.noise_var for c in axes]),
+        n_floors * len(axes),
         process_noise_m2_s4=cfg.fuse.process_noise_m2_s4,
     )
+    out = []
+    for a, columns in enumerate(axes):
+        cols = slice(a * n_floors, (a + 1) * n_floors)
+        along = replace(
+            fused,
+            acc_m_s2=fused.acc_m_s2[:, cols],
+            var_m2_s4=fused.var_m2_s4[:, cols],
+            observed=fused.observed[:, cols],
+        )
+        out.append(_bridged(columns, along, n_floors, heights_m, cfg))
+    return tuple(out)
+
+
+def _bridged(
+    columns: Columns,
+    fused: fusion.FusedFloors,
+    n_floors: int,
+    heights_m: np.ndarray,
+    cfg: ChainConfig,
+) -> FloorRecords:
+    """The fused floors with quiet edges kept quiet, bridged through their slip runs."""
     quiet = columns.quiet_edges(n_floors)
     if quiet.any():
         acc, observed = np.array(fused.acc_m_s2), np.array(fused.observed)
@@ -223,4 +253,22 @@ def floor_coverage(
             else:
                 entry["status"] = "gaps too long to bridge"
         info.append(entry)
+    return info, measured
+
+
+def coverage(
+    records: tuple[FloorRecords, ...],
+    has_phones: np.ndarray,
+    window: integrate.ShakingWindow,
+    settings: DriftSettings,
+) -> tuple[list[dict], np.ndarray]:
+    """:func:`floor_coverage` along every building axis (``records`` one per axis): a floor
+    is measured when it is along each. The entries are the x axis's, with the status of
+    the axis that failed where another did."""
+    found = [floor_coverage(r, has_phones, window, settings) for r in records]
+    info, measured = found[0]
+    for other_info, other in found[1:]:
+        for f in np.flatnonzero(measured & ~other):
+            info[f]["status"] = f"{other_info[f]['status']} (along y)"
+        measured = measured & other
     return info, measured

@@ -201,6 +201,7 @@ def building_headings(
     first_mode_hz: float,
     axes_azimuth_deg: float | None = None,
     settings: HeadingSettings = HeadingSettings(),
+    references: dict[int, str] | None = None,
 ) -> BuildingHeadings:
     """Every phone's heading in one building frame, from its record and its compass.
 
@@ -212,7 +213,8 @@ def building_headings(
     common offset unknown) are fused by weighted least squares on the circle; a phone the
     data do not tie to the reference phone is placed by its compass alone, with a reason
     when its sd exceeds ``max_sd_deg``. ``first_mode_hz`` is the building's lowest mode
-    (the lower of its two axes'), Hz.
+    (the lower of its two axes'), Hz. ``references`` {floor: device id} names a floor's
+    reference phone instead (one its mates agree with), where it has usable samples.
     """
     if first_mode_hz <= 0:
         raise ValueError(f"first_mode_hz must be positive, got {first_mode_hz}")
@@ -231,7 +233,8 @@ def building_headings(
 
     for floor in sorted({p.floor for p in phones}):
         members = sorted(p.device_id for p in phones if p.floor == floor)
-        fl = _within_floor(members, cleaned, fs, settings, pairs, why)
+        preferred = None if references is None else references.get(floor)
+        fl = _within_floor(members, cleaned, fs, settings, pairs, why, preferred)
         if fl is None:
             relations[floor] = FloorRelation(floor, None, None, "no usable samples")
         else:
@@ -299,8 +302,9 @@ def _relation_reason(rel: RelativeHeading, settings: HeadingSettings) -> str | N
     return rel.reason
 
 
-def _within_floor(members, cleaned, fs, settings, pairs, why) -> _Floor | None:
-    """One floor: its reference phone (the most weighted band power), every mate's heading
+def _within_floor(members, cleaned, fs, settings, pairs, why, preferred=None) -> _Floor | None:
+    """One floor: its reference phone (``preferred`` where it has usable samples, else the
+    most weighted band power), every mate's heading
     relative to it (appended to ``pairs``; why not, to ``why``) and the floor's mean record
     in the reference's frame; None when no phone has usable samples."""
     low, high = settings.floor_band_hz
@@ -312,7 +316,7 @@ def _within_floor(members, cleaned, fs, settings, pairs, why) -> _Floor | None:
         for i in members:
             why[i] = "no usable samples"
         return None
-    ref = candidates[0]
+    ref = preferred if preferred in candidates else candidates[0]
     angles = {ref: 0.0}
     for i in members:
         if i == ref:

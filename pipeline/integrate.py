@@ -202,7 +202,7 @@ def snr_corner_hz(
     corner = bounds_hz[0]
     scan = np.flatnonzero((freqs >= bounds_hz[0]) & (freqs <= reference_hz))[::-1]
     for col in range(acc.shape[1]):
-        smooth = _octave_smooth(freqs, spectrum[:, col], 1.0 / 3.0)
+        smooth = octave_smooth(freqs, spectrum[:, col], 1.0 / 3.0)
         snr = smooth / max(noise[col], 1e-12)
         below = scan[snr[scan] < threshold]
         if below.size:
@@ -228,7 +228,7 @@ def low_band_noise_psd(
     return np.mean(pxx[inside], axis=0)
 
 
-def _octave_smooth(freqs: np.ndarray, amp: np.ndarray, width_octaves: float) -> np.ndarray:
+def octave_smooth(freqs: np.ndarray, amp: np.ndarray, width_octaves: float) -> np.ndarray:
     """Mean of ``amp`` over [f 2^-w/2, f 2^w/2] at every frequency (cumulative sums)."""
     cum = np.concatenate([[0.0], np.cumsum(amp)])
     half = 2.0 ** (width_octaves / 2)
@@ -259,8 +259,8 @@ def first_mode_hz(
     above the phones' noise in this band.
     """
     freqs = np.fft.rfftfreq(np.asarray(bottom_m_s2).size, 1.0 / fs)
-    low = _octave_smooth(freqs, np.abs(np.fft.rfft(bottom_m_s2)), 1.0 / 6.0)
-    high = _octave_smooth(freqs, np.abs(np.fft.rfft(top_m_s2)), 1.0 / 6.0)
+    low = octave_smooth(freqs, np.abs(np.fft.rfft(bottom_m_s2)), 1.0 / 6.0)
+    high = octave_smooth(freqs, np.abs(np.fft.rfft(top_m_s2)), 1.0 / 6.0)
     inside = (freqs >= band_hz[0]) & (freqs <= band_hz[1])
     if not inside.any():
         raise ValueError(f"the records are too short to resolve {band_hz} Hz")

@@ -119,6 +119,12 @@ def own_grid(
         stream_still = bool(
             np.all(np.nanstd(window, axis=0) <= STILL_SIGMA_RATIO * np.nanstd(noise, axis=0))
         )
+    if noise is None and stream_still and _starts_shaking(own, pre):
+        raise PhoneRejected(
+            "its record starts shaking (an axis's sd in its first seconds is over "
+            f"{STILL_SIGMA_RATIO:g}x its quietest stretch's) and it sent no noise window "
+            "(CONTRACT §1, §7): no stillness to measure its noise"
+        )
     if stream_still:
         still, source = window, "record"
     elif noise is not None:
@@ -141,6 +147,32 @@ def own_grid(
         kept_time_s=t,
         row_time_s=clean.row_time_s - epoch_s,
     )
+
+
+def _starts_shaking(own: resample.UniformRecord, pre: slice) -> bool:
+    """Whether the record's pre-event window is shaking: an axis's sd there over
+    :data:`STILL_SIGMA_RATIO` times its sd in the record's quietest stretch of the same
+    length (windows a second apart, each at least 80 % held)."""
+    n = pre.stop - pre.start
+    acc = own.acc_m_s2
+    if n < 2 or acc.shape[0] < 2 * n:
+        return False
+    held = own.valid & np.isfinite(acc).all(axis=1)
+    x = np.where(held[:, None], acc, 0.0)
+    cum = np.vstack([np.zeros((1, 3)), np.cumsum(x, axis=0)])
+    cum2 = np.vstack([np.zeros((1, 3)), np.cumsum(x**2, axis=0)])
+    count = np.concatenate([[0], np.cumsum(held)])
+    starts = np.arange(0, acc.shape[0] - n + 1, max(1, round(own.fs)))
+    k = (count[starts + n] - count[starts]).astype(float)
+    ok = k >= 0.8 * n
+    if not ok.any():
+        return False
+    k = np.maximum(k[ok], 1.0)[:, None]
+    s1 = cum[starts[ok] + n] - cum[starts[ok]]
+    s2 = cum2[starts[ok] + n] - cum2[starts[ok]]
+    quietest = np.sqrt(np.maximum(s2 / k - (s1 / k) ** 2, 0.0)).min(axis=0)
+    first = np.nanstd(acc[pre], axis=0)
+    return bool(np.any(first > STILL_SIGMA_RATIO * np.maximum(quietest, 1e-12)))
 
 
 def _noise_grid(

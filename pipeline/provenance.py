@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 
 import numpy as np
@@ -57,18 +58,48 @@ def stories(peak: np.ndarray, band: Band | None, sources: tuple[str, ...]) -> li
     return out
 
 
+def add_axes(stories: list[dict], peaks: list[np.ndarray]) -> None:
+    """CONTRACT §3's optional ``peak_idr_axes`` of each estimated story: the peaks along
+    the building's x and y axes (``peaks``, (stories,) each)."""
+    for k, entry in enumerate(stories):
+        if entry.get("peak_idr") is not None and all(np.isfinite(p[k]) for p in peaks):
+            entry["peak_idr_axes"] = {
+                name: round(float(p[k]), 6) for name, p in zip("xy", peaks, strict=False)
+            }
+
+
+def per_axis(plans: list, restored: list[shear.Restored | None]) -> dict:
+    """Steps 5-6's choices (high-pass corner, step 6a's filter, step 5b's restoration):
+    for one axis as they are; for the building's two axes the x axis's under the same keys
+    and both under ``axes``."""
+
+    def one(plan, rest) -> dict:
+        return {
+            "highpass_corner_hz": None if plan.corner_hz is None else round(plan.corner_hz, 4),
+            "height_filter": None if plan.height is None else plan.height.provenance(),
+            "low_band_restored": restoration(rest),
+        }
+
+    entries = [one(p, r) for p, r in zip(plans, restored, strict=True)]
+    out = dict(entries[0])
+    if len(entries) > 1:
+        out["axes"] = dict(zip("xy", entries, strict=False))
+    return out
+
+
 def floors(
     phones: list[PhoneState],
     rejected: list[Rejection],
-    floor_disp_m: np.ndarray | None,
+    floor_disp_m: list[np.ndarray] | None,
     n_floors: int,
 ) -> list[dict]:
-    """CONTRACT §3 floor entries: devices used and rejected, peak displacement."""
+    """CONTRACT §3 floor entries: devices used and rejected, peak displacement (the length
+    of the horizontal vector whose components ``floor_disp_m`` holds)."""
     out = []
     for f in range(n_floors):
         peak = None
         if floor_disp_m is not None:
-            pk = drift.peak_abs(floor_disp_m[:, f])
+            pk = drift.peak_length([d[:, f] for d in floor_disp_m])
             peak = None if np.isnan(pk) else round(float(pk), 5)
         out.append(
             {
@@ -104,6 +135,7 @@ def phone(p: PhoneState) -> dict:
             "mu_k_estimate": p.slip.mu_k_estimate,
             "slip_fraction": round(float(p.slip.mask.mean()), 4),
         }
+    entry.update(orientation(p))
     if p.grid is not None:
         entry["noise_rms_m_s2"] = [round(float(s), 5) for s in p.grid.noise_sigma_m_s2]
         if p.grid.pre_event is None:  # its record starts shaking: an upload from its trigger
@@ -116,6 +148,29 @@ def phone(p: PhoneState) -> dict:
         "usable_fraction_in_window": p.usable_fraction_in_window,
     }
     entry.update({k: v for k, v in optional.items() if v is not None})
+    return entry
+
+
+def orientation(p: PhoneState) -> dict:
+    """The phone's tilt and heading in the building frame with their sd, degrees, and
+    where the heading came from (empty along x alone, CONTRACT v1's world)."""
+    if p.leveling is None:
+        return {}
+    lev = p.leveling
+    entry = {
+        "tilt_deg": round(math.degrees(lev.tilt_rad), 3),
+        "tilt_sd_deg": round(math.degrees(lev.tilt_sd_rad), 4),
+        "heading_deg": None,
+        "heading_sd_deg": None,
+    }
+    if p.moved is not None:
+        entry["moved"] = p.moved
+    o = p.orientation
+    if o is not None and o.heading_rad is not None:
+        entry["heading_deg"] = round(math.degrees(o.heading_rad) % 360.0, 3)
+        if o.heading_sd_rad is not None:
+            entry["heading_sd_deg"] = round(math.degrees(o.heading_sd_rad), 3)
+        entry["heading_source"] = o.source
     return entry
 
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from pipeline import io, slip
+from pipeline.orient import PhoneOrientation
+from pipeline.orientation import Leveling
 from pipeline.preprocess import OwnGrid, PreparedPhone
 from pipeline.timebase.grid import PhoneClock
 
@@ -14,9 +16,11 @@ from pipeline.timebase.grid import PhoneClock
 class PhoneState:
     """One phone of the building.
 
-    ``grid`` after the stamps step, ``prepared`` after step 1, ``slip`` after step 3,
-    ``clock`` from step 2 on. ``reject_reason`` is set once the chain stops using it; the
-    rest stays as it was then, for the provenance. From the latest alignment on the
+    ``grid`` after the stamps step (leveled, ``leveling``, where the chain uses both
+    horizontal axes), ``prepared`` after step 1 (turned into the building frame once
+    ``orientation`` holds its heading), ``slip`` after step 3, ``clock`` from step 2 on.
+    ``reject_reason`` is set once the chain stops using it; the rest stays as it was
+    then, for the provenance. From the latest alignment on the
     building grid: ``consensus_rejected_fraction`` (of all its samples, those its floor
     mates outvoted), ``outvoted_share`` (of the shaking window) and
     ``usable_fraction_in_window``.
@@ -25,6 +29,10 @@ class PhoneState:
     recording: io.PhoneRecording
     floor: int
     grid: OwnGrid | None = None
+    leveling: Leveling | None = None
+    moved: str | None = None
+    """Where the phone was moved during its recording (its record left out from then)."""
+    orientation: PhoneOrientation | None = None
     prepared: PreparedPhone | None = None
     slip_input: slip.SlipInput | None = field(default=None, repr=False)
     slip: slip.SlipResult | None = None

@@ -66,7 +66,8 @@ def test_result_follows_the_contract(full):
     assert result["provenance"]["height_filter"] is None  # step 6a is off by default
     assert result["provenance"]["config"]["slip"]["method"] == "lstm"
     timings = result["provenance"]["timings_s"]
-    assert set(timings) == {"stamps", "denoise", "slip", "sync", "fuse", "integrate", "drift"}
+    steps = {"stamps", "denoise", "slip", "orient", "sync", "fuse", "integrate", "drift"}
+    assert set(timings) == steps
     assert all(t >= 0 for t in timings.values())
 
 
@@ -248,8 +249,10 @@ def test_phones_uploading_from_their_trigger_are_assessed_from_their_noise_windo
     # without their noise windows the same records hold no stillness to measure
     for noise in (tmp_path / "triggered").glob("*.noise.csv"):
         noise.unlink()
-    blind = assess_folder(tmp_path / "triggered")  # it takes the shaking for the noise
-    assert blind["stories"] != triggered["stories"]
+    blind = assess_folder(tmp_path / "triggered")  # never the shaking taken for the noise
+    assert blind["tag"] == "unknown"
+    reasons = [r["reason"] for f in blind["floors"] for r in f["devices_rejected"]]
+    assert reasons and all("starts shaking" in r and "no noise window" in r for r in reasons)
 
 
 def test_a_still_record_keeps_its_own_stillness_beside_a_noise_window(tmp_path, full_folder, full):
@@ -401,12 +404,10 @@ def test_restored_stories_carry_step_5b_error_once_past_the_yellow_limit():
     """bench/restore_error.py's quantiles, q05 and q95: the truth lies within
     peak / (1 + q), so the edges reach out by peak (1 / (1 + q05) - 1) and
     peak (1 - 1 / (1 + q95)), in quadrature with the band, on restored stories only."""
-    from types import SimpleNamespace
-
     cfg = chain_config({"drift": {"restore_error_quantiles": [-0.375, 0.075]}}).drift
     peak = np.array([0.012, 0.004])
     band = uncertainty.Band(np.array([-0.002, -0.001]), np.array([0.003, 0.001]))
-    restored = SimpleNamespace(applied=np.array([True, False]))
+    restored = np.array([True, False])
     low, high = uncertainty.with_restoration_error(band, peak, restored, 0.007, cfg)
     up, down = 0.012 * (1 / 0.625 - 1), 0.012 * (1 - 1 / 1.075)
     np.testing.assert_allclose(high, [np.hypot(0.003, up), 0.001])
@@ -438,7 +439,7 @@ def test_the_softer_corner_widens_the_band_only_beyond_what_noise_gives():
         filled, _ = floor_displacements(floor_acc, measured, plan)
         peak = drift.peak_abs(drift.story_drift_ratios(filled.disp_m, heights))
         zero = uncertainty.Band(np.zeros(3), np.zeros(3))
-        return uncertainty.widen_for_corner(zero, peak, floor_acc, measured, plan, cfg).high
+        return uncertainty.widen_for_corner(zero, peak, [floor_acc], measured, [plan], cfg).high
 
     # noise alone: the softer corner's rise is the noise's, and the band stays put
     np.testing.assert_array_equal(widened(noise), 0.0)
@@ -469,7 +470,7 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
         plan = Integration(fs, window, heights, corner, cfg.drift, still_records(acc, window))
         filled, _ = floor_displacements(acc, measured, plan)
         idr = drift.story_drift_ratios(filled.disp_m, heights)
-        bias = uncertainty.noise_peak_bias(idr, measured, plan)
+        bias = uncertainty.noise_peak_bias([idr], measured, [plan])
         return drift.peak_abs(idr)[0], bias[0]
 
     truth, no_bias = peak_and_bias(signal)  # no noise in the stillness: no lift
@@ -486,4 +487,4 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
     off_plan = Integration(fs, window, heights, corner, off.drift, still_records(noisy, window))
     filled, _ = floor_displacements(noisy, measured, off_plan)
     idr = drift.story_drift_ratios(filled.disp_m, heights)
-    assert uncertainty.noise_peak_bias(idr, measured, off_plan)[0] == 0.0
+    assert uncertainty.noise_peak_bias([idr], measured, [off_plan])[0] == 0.0
