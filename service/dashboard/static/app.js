@@ -75,6 +75,22 @@
     return x === null || x === undefined ? "unknown" : `${(x * 100).toFixed(digits)} %`;
   }
 
+  const isNum = (v) => typeof v === "number" && Number.isFinite(v);
+
+  // degrees with an optional sd: "212.0° ± 3.1°"
+  function deg(value, sd) {
+    if (!isNum(value)) return "—";
+    return `${value.toFixed(1)}°${isNum(sd) ? ` ± ${sd.toFixed(sd < 1 ? 2 : 1)}°` : ""}`;
+  }
+
+  // CONTRACT §3's optional peak_idr_axes: {x, y} along the building's axes, or null
+  function axesOf(st) {
+    const a = st.peak_idr_axes;
+    if (!a || typeof a !== "object") return null;
+    const out = { x: isNum(a.x) ? a.x : null, y: isNum(a.y) ? a.y : null };
+    return out.x === null && out.y === null ? null : out;
+  }
+
   function mm(x) {
     return x === null || x === undefined ? "n/a" : `${(x * 1000).toFixed(1)} mm`;
   }
@@ -401,22 +417,37 @@
     );
     const out = [title, summary];
     if (prov.tag_reason) out.push(h("p", { class: "note", id: "tag-reason", text: `Why: ${prov.tag_reason}` }));
+    const orientation = prov.orientation && typeof prov.orientation === "object" ? prov.orientation : null;
+    const withAxes = a.stories.some((st) => axesOf(st) !== null);
+    const driftCaption = withAxes
+      ? h(
+          "figcaption",
+          {},
+          "Story peak drift over height: the peak length of the horizontal drift vector (line) with its 90 % band, and its peaks along the building's axes: ",
+          h("span", { class: "swatch axis-x", "aria-hidden": "true" }),
+          " x (upper bar), ",
+          h("span", { class: "swatch axis-y", "aria-hidden": "true" }),
+          " y (lower bar). Dashed lines are the tag limits.",
+        )
+      : h("figcaption", { text: "Story peak drift over height: the peak length of the horizontal drift vector, with its 90 % band; dashed lines are the tag limits." });
     out.push(
       h(
         "div",
         { class: "plots" },
-        h("figure", { class: "plot" }, driftProfile(a.stories, b.story_heights_m, limits), h("figcaption", { text: "Story peak drift over height with its 90 % band; dashed lines are the tag limits." })),
+        h("figure", { class: "plot" }, driftProfile(a.stories, b.story_heights_m, limits), driftCaption),
         h("figure", { class: "plot" }, displacementProfile(a.floors, b.story_heights_m), h("figcaption", { text: "Peak horizontal displacement of each floor during the event." })),
       ),
+      frameNote(orientation, withAxes),
       d.history
         ? h("figure", { class: "plot wide" }, displacementHistory(d.history), h("figcaption", { text: "Floor displacement over the shaking window (the chain's step 6; dashed: floors interpolated over height)." }))
         : h("p", { class: "note", id: "history-note", text: "Displacement history over time: not available for this assessment (no stored data in its window)." }),
       h("h3", { text: "Stories" }),
-      storiesTable(a.stories),
+      storiesTable(a.stories, withAxes),
       h("h3", { text: "Floors and phones" }),
       floorsTable(a.floors, prov.floors || []),
-      h("h3", { text: "Phones: used or masked, and why" }),
-      phonesTable(prov.phones || [], prov.unreadable || []),
+      h("h3", { text: "Phones: heading, tilt, used or masked, and why" }),
+      headingNote(orientation, prov.phones || []),
+      phonesTable(prov.phones || [], prov.unreadable || [], orientation),
       h("h3", { text: "Events" }),
       eventsTable(d.events, false),
       h(
@@ -439,6 +470,47 @@
     return h("div", {}, h("dt", { text: label }), h("dd", { text: value }));
   }
 
+  // Which horizontal frame the drifts and headings are in (provenance.orientation).
+  function frameNote(orientation, withAxes) {
+    let text;
+    let frame = "none";
+    if (orientation === null) {
+      text = withAxes
+        ? "Drift: the peak length of the horizontal drift vector, and its peaks along the building's x and y axes."
+        : "Drift: the peak length of the story drift; this assessment names no horizontal frame (phones taken as aligned with the building's x axis).";
+    } else if (orientation.frame === "building-axes") {
+      frame = "building-axes";
+      const sd = isNum(orientation.frame_sd_deg) ? ` (frame known to ± ${orientation.frame_sd_deg.toFixed(1)}°)` : "";
+      text = `Frame: the building's axes${sd}. Drift: the peak length of the horizontal drift vector${withAxes ? ", and its peaks along the building's x and y axes" : ""}.`;
+    } else if (orientation.frame === "reference-phone") {
+      frame = "reference-phone";
+      const ref = orientation.reference_device ? `phone ${orientation.reference_device}` : "a reference phone";
+      const why = orientation.frame_reason ? ` (${orientation.frame_reason})` : "";
+      text = `Frame: the x axis of ${ref}; the building's axes are not known${why}. Drift: the peak length of the horizontal drift vector only, no per-axis peaks.`;
+    } else {
+      frame = "other";
+      text = `Frame: ${orientation.frame === undefined ? "not named" : orientation.frame}. Drift: the peak length of the horizontal drift vector.`;
+    }
+    if (orientation !== null && isNum(orientation.first_mode_hz)) text += ` First mode: ${orientation.first_mode_hz.toFixed(2)} Hz.`;
+    return h("p", { class: "note", id: "frame-note", "data-frame": frame, text });
+  }
+
+  function headingNote(orientation, phones) {
+    const any = phones.some((p) => "heading_deg" in p || "tilt_deg" in p);
+    let text;
+    if (orientation && orientation.frame === "reference-phone") {
+      const ref = orientation.reference_device ? `phone ${orientation.reference_device}` : "the reference phone";
+      text = `Headings are relative to ${ref}: the angle of each phone's x axis from that phone's x axis, counterclockwise seen from above (the building's axes are not known).`;
+    } else if (orientation && orientation.frame === "building-axes") {
+      text = "Headings: the angle of each phone's x axis from the building's x axis, counterclockwise seen from above. Tilt: the phone's angle from lying level.";
+    } else if (any) {
+      text = "Headings: the angle of each phone's x axis in the assessment's frame, counterclockwise seen from above.";
+    } else {
+      text = "Headings and tilts were not estimated in this assessment.";
+    }
+    return h("p", { class: "note", id: "heading-note", text });
+  }
+
   function elevations(heights) {
     const e = [0];
     for (const height of heights) e.push(e[e.length - 1] + height);
@@ -453,7 +525,12 @@
     const ih = H - m.t - m.b;
     const elev = elevations(heights);
     const top = elev[elev.length - 1];
-    const values = stories.flatMap((st) => [st.peak_idr, st.peak_idr_high]).filter((v) => v !== null && v !== undefined);
+    const values = stories
+      .flatMap((st) => {
+        const ax = axesOf(st);
+        return [st.peak_idr, st.peak_idr_high, ax && ax.x, ax && ax.y];
+      })
+      .filter(isNum);
     const biggest = values.length ? Math.max(...values) : 0;
     // up to the yellow limit at least; the red limit is drawn when it is in range, else named
     const xmax = limits ? Math.max(biggest * 1.25, limits.yellow * 1.3) : Math.max(biggest * 1.25, 0.005);
@@ -463,8 +540,8 @@
     const svg = s("svg", { id: "drift-profile", viewBox: `0 0 ${W} ${H}`, role: "img", "aria-labelledby": "drift-title drift-desc", "data-stories": stories.length });
     const known = stories.filter((st) => st.peak_idr !== null && st.peak_idr !== undefined);
     svg.append(
-      s("title", { id: "drift-title", text: "Story drift profile" }),
-      s("desc", { id: "drift-desc", text: stories.map((st) => `story ${st.story}: ${pct(st.peak_idr)} (${st.source})`).join("; ") }),
+      s("title", { id: "drift-title", text: "Story drift profile: peak of the horizontal drift vector" }),
+      s("desc", { id: "drift-desc", text: stories.map((st) => `story ${st.story}: ${pct(st.peak_idr)}${axesText(st)} (${st.source})`).join("; ") }),
       s("defs", {}, s("pattern", { id: "hatch", width: 6, height: 6, patternUnits: "userSpaceOnUse", patternTransform: "rotate(45)" }, s("rect", { width: 6, height: 6, fill: "#eaeef2" }), s("line", { x1: 0, y1: 0, x2: 0, y2: 6, stroke: "#8c959f", "stroke-width": 2 }))),
     );
     if (limits) {
@@ -491,7 +568,7 @@
     axis.append(
       s("line", { x1: m.l, x2: m.l + iw, y1: m.t + ih, y2: m.t + ih }),
       s("line", { x1: m.l, x2: m.l, y1: m.t, y2: m.t + ih }),
-      s("text", { x: m.l + iw / 2, y: H - 8, "text-anchor": "middle", text: "peak interstory drift ratio (%)" }),
+      s("text", { x: m.l + iw / 2, y: H - 8, "text-anchor": "middle", text: "peak interstory drift ratio, vector length (%)" }),
     );
     svg.append(axis);
     if (limits) {
@@ -521,7 +598,16 @@
         );
       } else {
         const band = st.peak_idr_low !== null && st.peak_idr_low !== undefined && st.peak_idr_high !== null && st.peak_idr_high !== undefined;
-        g.append(s("title", { text: `story ${st.story}: peak ${pct(st.peak_idr)}${band ? ` (90 % band ${pct(st.peak_idr_low)} to ${pct(st.peak_idr_high)})` : ""}, ${st.source}` }));
+        g.append(s("title", { text: `story ${st.story}: vector peak ${pct(st.peak_idr)}${band ? ` (90 % band ${pct(st.peak_idr_low)} to ${pct(st.peak_idr_high)})` : ""}${axesText(st)}, ${st.source}` }));
+        const ax = axesOf(st);
+        if (ax) {
+          // bars from zero: x in the story's upper part, y in its lower part
+          const hgt = y0 - y1;
+          for (const [name, value, top] of [["x", ax.x, 0.18], ["y", ax.y, 0.56]]) {
+            if (value === null) continue;
+            g.append(s("rect", { class: `axis-bar axis-${name}`, "data-axis": name, "data-value": value, x: m.l, y: y1 + top * hgt, width: Math.max(1, x(value) - m.l), height: 0.26 * hgt }));
+          }
+        }
         if (band) g.append(s("rect", { class: "band", x: x(st.peak_idr_low), y: y1, width: Math.max(1, x(st.peak_idr_high) - x(st.peak_idr_low)), height: y0 - y1 }));
         g.append(s("line", { class: "peak", x1: x(st.peak_idr), x2: x(st.peak_idr), y1: y0, y2: y1 }));
         stepPoints.push([x(st.peak_idr), y0], [x(st.peak_idr), y1]);
@@ -530,6 +616,12 @@
     }
     if (known.length > 1) svg.append(s("polyline", { class: "profile", points: stepPoints.map((p) => p.join(",")).join(" ") }));
     return svg;
+  }
+
+  function axesText(st) {
+    const ax = axesOf(st);
+    if (!ax) return "";
+    return `; along the axes x ${ax.x === null ? "n/a" : pct(ax.x)}, y ${ax.y === null ? "n/a" : pct(ax.y)}`;
   }
 
   function displacementProfile(floors, heights) {
@@ -640,21 +732,27 @@
     );
   }
 
-  function storiesTable(stories) {
+  function storiesTable(stories, withAxes) {
+    const head = ["Story", { label: "Peak drift (vector)", num: true }, { label: "90 % band", num: true }];
+    if (withAxes) head.push({ label: "Along x", num: true }, { label: "Along y", num: true });
+    head.push("Source");
     return table(
       "stories",
-      "Story peak drifts",
-      ["Story", { label: "Peak drift", num: true }, { label: "90 % band", num: true }, "Source"],
-      stories.map((st) =>
-        h(
+      "Story peak drifts: the peak length of the horizontal drift vector, and along the building's axes where known",
+      head,
+      stories.map((st) => {
+        const ax = axesOf(st);
+        return h(
           "tr",
           { "data-story": st.story },
           h("th", { scope: "row", text: st.story }),
           h("td", { class: "num", text: pct(st.peak_idr) }),
           h("td", { class: "num", text: st.peak_idr_low !== undefined && st.peak_idr_low !== null ? `${pct(st.peak_idr_low)} – ${pct(st.peak_idr_high)}` : "—" }),
+          withAxes ? h("td", { class: "num axis-x", text: ax && ax.x !== null ? pct(ax.x) : "—" }) : null,
+          withAxes ? h("td", { class: "num axis-y", text: ax && ax.y !== null ? pct(ax.y) : "—" }) : null,
           h("td", { text: st.source }),
-        ),
-      ),
+        );
+      }),
     );
   }
 
@@ -678,31 +776,41 @@
     );
   }
 
-  function phonesTable(phones, unreadable) {
-    const rows = phones.map((p) =>
-      h(
+  // "—" where the assessment has no orientation for the phone, "undetermined" where it
+  // estimated the tilt but could not give the heading
+  function headingCell(p, orientation) {
+    if (!("heading_deg" in p) && !("tilt_deg" in p)) return { text: "—" };
+    if (!isNum(p.heading_deg)) return { text: "undetermined", class: "undetermined" };
+    const ref = orientation && orientation.frame === "reference-phone" && orientation.reference_device === p.device_id;
+    return { text: `${deg(p.heading_deg, p.heading_sd_deg)}${ref ? " (reference)" : ""}`, class: ref ? "reference" : null };
+  }
+
+  function phonesTable(phones, unreadable, orientation) {
+    const headingLabel = orientation && orientation.frame === "reference-phone" ? "Heading (rel. to reference)" : orientation && orientation.frame === "building-axes" ? "Heading (building axes)" : "Heading";
+    const rows = phones.map((p) => {
+      const heading = headingCell(p, orientation);
+      return h(
         "tr",
-        { "data-device-id": p.device_id, class: p.used ? "used" : "masked" },
+        { "data-device-id": p.device_id, class: p.used ? "used" : "masked", "data-heading-source": p.heading_source || null },
         h("th", { scope: "row", text: p.device_id }),
         h("td", { text: p.floor }),
         h("td", { text: p.model || "—" }),
+        h("td", { class: `num heading${heading.class ? ` ${heading.class}` : ""}`, text: heading.text }),
+        h("td", { class: "num tilt", text: deg(p.tilt_deg, p.tilt_sd_deg) }),
+        h("td", { class: "heading-source", text: p.heading_source || "—" }),
         h("td", { text: p.used ? "used" : "masked" }),
         h("td", { text: p.reason || (p.used ? "—" : "unknown") }),
         h("td", { class: "num", text: p.slip ? pct(p.slip.slip_fraction, 1) : "—" }),
         h("td", { class: "num", text: p.clock_offset_s !== undefined && p.clock_offset_s !== null ? `${(p.clock_offset_s * 1000).toFixed(1)} ms${p.clock_trusted === false ? " (untrusted)" : ""}` : "—" }),
         h("td", { class: "num", text: p.usable_fraction_in_window !== undefined ? pct(p.usable_fraction_in_window, 1) : "—" }),
-      ),
-    );
+      );
+    });
+    const head = ["Phone", "Floor", "Model", { label: headingLabel, num: true }, { label: "Tilt", num: true }, "Heading from", "Status", "Reason", { label: "Sliding", num: true }, { label: "Clock offset", num: true }, { label: "Usable in window", num: true }];
     for (const u of unreadable) {
-      rows.push(h("tr", { "data-device-id": u.stem, class: "masked" }, h("th", { scope: "row", text: u.stem }), h("td", { text: "—" }), h("td", { text: "—" }), h("td", { text: "masked" }), h("td", { text: `unreadable: ${u.reason}` }), h("td", {}), h("td", {}), h("td", {})));
+      rows.push(h("tr", { "data-device-id": u.stem, class: "masked" }, h("th", { scope: "row", text: u.stem }), h("td", { text: "—" }), h("td", { text: "—" }), h("td", {}), h("td", {}), h("td", {}), h("td", { text: "masked" }), h("td", { text: `unreadable: ${u.reason}` }), h("td", {}), h("td", {}), h("td", {})));
     }
-    if (rows.length === 0) rows.push(h("tr", {}, h("td", { colspan: 8, class: "note", text: "No per-phone provenance in this assessment." })));
-    return table(
-      "phones",
-      "Phones used or masked, and why",
-      ["Phone", "Floor", "Model", "Status", "Reason", { label: "Sliding", num: true }, { label: "Clock offset", num: true }, { label: "Usable in window", num: true }],
-      rows,
-    );
+    if (rows.length === 0) rows.push(h("tr", {}, h("td", { colspan: head.length, class: "note", text: "No per-phone provenance in this assessment." })));
+    return table("phones", "Phones: heading and tilt, used or masked, and why", head, rows);
   }
 
   function eventsTable(events, withBuilding) {
