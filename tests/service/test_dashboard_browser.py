@@ -3,11 +3,12 @@
 The API runs under uvicorn in a thread on a free port, on SQLite, with three
 buildings: ``c3`` assessed by the real chain (a simulated 3-story frame,
 one phone a floor), ``annex`` with a red CONTRACT §3 result written by hand,
-and ``depot`` (no location, never assessed). Chromium is Debian's
-``/usr/bin/chromium`` driven by playwright; a missing browser FAILS the test
-(``apt-get install -y chromium``): a skipped browser test would hide a broken
-dashboard. The screenshot goes to ``tests/artifacts/dashboard.png``
-(``QUAKETAG_TEST_ARTIFACTS`` overrides the folder).
+and ``depot`` (no location, never assessed), in Debian's Chromium
+(``tests/service/browser.py``: a missing browser FAILS the test). The
+screenshot goes to ``tests/artifacts/dashboard.png``
+(``QUAKETAG_TEST_ARTIFACTS`` overrides the folder). The building page's
+rendering of each CONTRACT §3 key is tested on hand-written documents in
+``test_dashboard_render.py``.
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ from service.store.buildings import register_building
 from service.store.db import make_engine, make_sessionmaker, session_scope
 from service.store.events import open_event
 from service.store.transactions import unit_of_work
+from tests.service.browser import chromium
 from tests.service.live_server import LiveServer
 
-CHROMIUM = Path("/usr/bin/chromium")
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(os.environ.get("QUAKETAG_TEST_ARTIFACTS", REPO / "tests" / "artifacts"))
 
@@ -121,19 +122,8 @@ def served(tmp_path_factory, chain_result):
 
 @pytest.fixture(scope="module")
 def browser():
-    if not CHROMIUM.exists():
-        pytest.fail(
-            f"Chromium is not installed at {CHROMIUM}; the dashboard test needs it: "
-            "apt-get update && apt-get install -y chromium"
-        )
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        pytest.fail("playwright is not installed: pip install playwright (no 'playwright install')")
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
-        yield browser
-        browser.close()
+    with chromium() as b:
+        yield b
 
 
 def test_dashboard_shows_tags_drift_profile_and_goes_stale(served, browser, chain_result):
@@ -187,6 +177,15 @@ def test_dashboard_shows_tags_drift_profile_and_goes_stale(served, browser, chai
     assert page.locator("#displacement-history g.history-floor polyline").count() == 4
     phones = page.locator("#phones tbody tr[data-device-id]")
     assert phones.count() == len(chain_result["provenance"]["phones"])
+    # each phone's heading as the chain gave it: a number, "undetermined", or none estimated
+    for p in chain_result["provenance"]["phones"]:
+        cell = page.locator(f'#phones tr[data-device-id="{p["device_id"]}"] td.heading')
+        if p.get("heading_deg") is not None:
+            shown = float(cell.inner_text().split("°")[0])
+            assert abs(shown - p["heading_deg"]) <= 0.05 + 1e-9
+        else:
+            assert cell.inner_text() in {"—", "undetermined"}
+    assert page.locator("#frame-note").count() == 1
     assert page.locator("#building-heading .tag").inner_text() == TAG_TEXT[tag]
     page.wait_for_function("document.getElementById('status').dataset.state === 'live'")
 
