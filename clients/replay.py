@@ -33,7 +33,10 @@ For a CONTRACT §1-2 folder (``quaketag simulate`` writes them):
    comes after commit); over zenoh (fire and forget) the replay polls each
    device's ``status`` key (:mod:`protocol.keys`) until every seq is
    stored, resends what is missing once, and fails if anything is still
-   missing, with the refusals the service reported.
+   missing, with the refusals the service reported. Noise windows are
+   confirmed too (``noise_stored``), at ``--speed max`` before any chunk
+   goes out: the service stores noise and chunks on separate threads, and a
+   triggered phone's detector must be armed by its noise, not by its shaking.
 
 :func:`replay` returns a :class:`ReplayReport` and raises
 :class:`ReplayError` (with a sentence saying what failed) otherwise.
@@ -393,7 +396,14 @@ def _schedule(phones: list[Phone], transport: str, speed: str, batch_s: float):
 
 
 def _send_all(sender: Sender, phones, transport, speed, batch_s, clock, sleep) -> None:
+    """Every frame in :func:`_schedule`'s order; the noise windows confirmed stored before
+    the first chunk at ``--speed max`` (as a phone's noise goes out long before its event),
+    after the last frame at ``--speed 1``."""
+    noise_confirmed = False
     for due_ns, _, phone, kind, frames in _schedule(phones, transport, speed, batch_s):
+        if speed == "max" and kind is FrameKind.CHUNK and not noise_confirmed:
+            confirm_noise_all(sender, phones, transport)
+            noise_confirmed = True
         if speed == "1":
             wait_s = due_ns / NS_PER_S - clock()
             if wait_s > 0:
@@ -402,6 +412,29 @@ def _send_all(sender: Sender, phones, transport, speed, batch_s, clock, sleep) -
             sender.send_noise(phone.device, frames[0])
         else:
             sender.send_chunks(phone.device, frames)
+    if not noise_confirmed:
+        confirm_noise_all(sender, phones, transport)
+
+
+def confirm_noise_all(sender: Sender, phones: list[Phone], transport: str) -> None:
+    """Every phone that sent a noise window has one stored; :class:`ReplayError` naming
+    those that do not, with the refusals the service reported.
+
+    A phone uploading around its trigger depends on it: without it the service arms that
+    phone's detector, and the chain measures its stillness, on the start of its shaking.
+    """
+    problems = []
+    for p in phones:
+        if p.noise is None or sender.confirm_noise(p.device, timeout_s=CONFIRM_TIMEOUT_S):
+            continue
+        refusals = [r for r in sender.refusals(p.device) if r.get("kind") == "noise"]
+        why = "; ".join(f"{r['code']}: {r['detail']}" for r in refusals[-3:])
+        problems.append(
+            f"{p.device.device_id}: its noise window was not stored"
+            + (f"; the service said: {why}" if why else "")
+        )
+    if problems:
+        raise ReplayError(f"over {transport}: " + " | ".join(problems))
 
 
 def confirm_all(sender: Sender, phones: list[Phone], transport: str) -> None:

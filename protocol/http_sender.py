@@ -81,6 +81,7 @@ class HttpSender:
         self.sleep = sleep
         self.clock = clock
         self._stored: dict[str, set[int]] = {}
+        self._noise: set[str] = set()  # devices whose noise window the service stored
 
     def _post(self, path: str, device: DeviceRef, body: bytes) -> dict:
         headers = {**bearer_header(device.token), "Content-Type": wire.MEDIA_TYPE}
@@ -123,6 +124,7 @@ class HttpSender:
 
     def send_noise(self, device: DeviceRef, frame: Frame) -> None:
         self._post(HTTP_NOISE_PATH, device, wire.encode_frame(frame))
+        self._noise.add(device.device_id)
 
     def send_chunks(self, device: DeviceRef, frames: Sequence[Frame]) -> None:
         stored = self._stored.setdefault(device.device_id, set())
@@ -141,6 +143,10 @@ class HttpSender:
 
     def confirm(self, device: DeviceRef, seqs: set[int], *, timeout_s: float = 0.0) -> set[int]:
         return set(seqs) - self._stored.get(device.device_id, set())
+
+    def confirm_noise(self, device: DeviceRef, *, timeout_s: float = 0.0) -> bool:
+        """The noise POST's answer came after commit (a refusal raised)."""
+        return device.device_id in self._noise
 
     def refusals(self, device: DeviceRef) -> list[dict]:
         return []

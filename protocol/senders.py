@@ -47,6 +47,10 @@ class Sender(Protocol):
         """The seqs of ``seqs`` not (yet) stored after waiting up to ``timeout_s``."""
         ...
 
+    def confirm_noise(self, device: DeviceRef, *, timeout_s: float) -> bool:
+        """Whether a noise window of the device is stored, after waiting up to ``timeout_s``."""
+        ...
+
     def refusals(self, device: DeviceRef) -> list[dict]:
         """The device's latest refusals the service reported (``{kind, code, detail}``)."""
         ...
@@ -107,6 +111,15 @@ class MemorySender:
             raise DeliveryError(f"{key}: status refused ({exc.code}): {exc.detail}") from exc
         self._refusals = status.get("rejected", [])
         return set(seqs) - expand_ranges(status["stored_seqs"])
+
+    def confirm_noise(self, device: DeviceRef, *, timeout_s: float = 0.0) -> bool:
+        key = device_key(device.building_id, device.floor, device.device_id, STATUS)
+        try:
+            status = self.transport.query_status(key, token_attachment(device.token))
+        except ServiceError as exc:
+            raise DeliveryError(f"{key}: status refused ({exc.code}): {exc.detail}") from exc
+        self._refusals = status.get("rejected", [])
+        return bool(status["noise_stored"])
 
     def refusals(self, device: DeviceRef) -> list[dict]:
         return list(self._refusals)

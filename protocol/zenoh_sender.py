@@ -10,7 +10,8 @@ for, so tests and demos stay on loopback).
 :class:`ZenohSender` connects to the service, declares one publisher per key
 (:mod:`protocol.keys`) with ``CongestionControl.BLOCK`` and
 ``Reliability.RELIABLE`` (a full service slows the phone down instead of
-losing data), and confirms by polling the device's ``status`` key.
+losing data), and confirms chunks and noise windows by polling the device's ``status``
+key.
 """
 
 from __future__ import annotations
@@ -151,6 +152,20 @@ class ZenohSender:
                 deadline = time.monotonic() + timeout_s
             elif time.monotonic() > deadline:
                 return missing
+            time.sleep(0.05)
+
+    def confirm_noise(self, device: DeviceRef, *, timeout_s: float = 30.0) -> bool:
+        """Poll ``status`` until a noise window of the device is stored, or ``timeout_s``
+        passes (noise has a subscriber of its own on the service: it may be stored after
+        chunks sent after it)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            status = self.status(device)
+            self._refusals[device.device_id] = status.get("rejected", [])
+            if status["noise_stored"]:
+                return True
+            if time.monotonic() > deadline:
+                return False
             time.sleep(0.05)
 
     def refusals(self, device: DeviceRef) -> list[dict]:

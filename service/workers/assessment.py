@@ -11,7 +11,11 @@ sent that ends by its last sample (as a ``<stem>.noise.csv`` beside a pair: the 
 takes the phone's stillness from it where its data start shaking, CONTRACT §7). Recordings
 are sorted
 by device id, as ``read_folder`` sorts by stem. A device without data in the
-window is a failure entry, as an unreadable file is.
+window is a failure entry, as an unreadable file is, its reason naming the latest noise
+window it sent by the window's end (a triggered phone that did not trigger sends only
+that); a stored noise window that cannot stand for a recording's stillness (older than
+24 h, too short, not still) is a note (:attr:`pipeline.io.FolderReading.notes`), as a
+refused ``<stem>.noise.csv`` is.
 
 :func:`devices_on_probation` names the devices registered on their building and
 floor less than ``probation_s`` before the window opens (RELIABILITY_TESTS E4).
@@ -55,6 +59,7 @@ def load_reading(
     recordings: list[io.PhoneRecording] = []
     failures: list[tuple[str, str]] = []
     failed_metadata: dict[str, io.PhoneMetadata] = {}  # so a failed phone is named on its floor
+    notes: list[tuple[str, str]] = []
     for device in devices_of_building(session, building_id):
         try:
             metadata = io.PhoneMetadata.from_dict(
@@ -68,7 +73,9 @@ def load_reading(
             continue
         chunks = chunks_in_range(session, device.device_id, start_ns, end_ns)
         if not chunks:
-            failures.append((device.device_id, "no data stored in the event window"))
+            failures.append(
+                (device.device_id, _no_data_reason(session, device.device_id, start_ns, end_ns))
+            )
             failed_metadata[device.device_id] = metadata
             continue
         stamps, samples = [], []
@@ -86,9 +93,10 @@ def load_reading(
         acc_m_s2 = np.concatenate(samples).astype(np.float64)
         time_s.setflags(write=False)
         acc_m_s2.setflags(write=False)
-        recording = _with_stored_noise(
+        recording, refused = _with_stored_noise(
             session, io.PhoneRecording(metadata, time_s, acc_m_s2, "contract"), time_ns[-1]
         )
+        notes += [(device.device_id, problem) for problem in refused]
         if device.doc.get("calibration") is not None:
             try:  # checked at registration; a row written otherwise fails here, by name
                 recording = io.with_calibration(
@@ -100,28 +108,53 @@ def load_reading(
                 continue
         recordings.append(recording)
     recordings.sort(key=lambda r: r.device_id)
-    return io.FolderReading(building, tuple(recordings), tuple(sorted(failures)), failed_metadata)
+    return io.FolderReading(
+        building, tuple(recordings), tuple(sorted(failures)), failed_metadata, tuple(sorted(notes))
+    )
+
+
+def _no_data_reason(session: Session, device_id: str, start_ns: int, end_ns: int) -> str:
+    """Why a registered device has nothing in the event window ``[start_ns, end_ns]``, said
+    with the latest noise window it sent by the window's end: a phone uploading around its
+    own trigger (CONTRACT §7) that did not trigger sends that window and nothing else."""
+    reason = "no data stored in the event window"
+    profile = noise_before(session, device_id, int(end_ns))
+    if profile is None:
+        return f"{reason}, and no noise window sent by its end"
+    lead_s = (start_ns - profile.t_last_ns) / NS_PER_S
+    if lead_s > contract.MAX_NOISE_AGE_S:
+        return (
+            f"{reason}; its latest noise window ends {lead_s / 3600.0:.1f} h before it "
+            f"(CONTRACT §1 takes one within {contract.MAX_NOISE_AGE_S / 3600.0:g} h)"
+        )
+    when = f"{abs(lead_s):.1f} s {'before' if lead_s >= 0 else 'after'} the window's start"
+    return (
+        f"{reason}, only a noise window (stored noise window {profile.id}, ending {when}): "
+        "a phone uploading around its own trigger that did not trigger (CONTRACT §7)"
+    )
 
 
 def _with_stored_noise(
     session: Session, recording: io.PhoneRecording, until_ns: int
-) -> io.PhoneRecording:
+) -> tuple[io.PhoneRecording, list[str]]:
     """``recording`` with the device's latest stored noise window that ends by ``until_ns``,
-    where it can stand for the recording's stillness (:func:`pipeline.contract.noise_problems`)."""
+    where it can stand for the recording's stillness (:func:`pipeline.contract.noise_problems`);
+    the problems that kept it out otherwise (for :attr:`pipeline.io.FolderReading.notes`)."""
     profile = noise_before(session, recording.device_id, int(until_ns))
     if profile is None:
-        return recording
+        return recording, []
     time_ns, acc = decode_payload(profile.payload, profile.n_samples)
     time_s = time_ns.astype(np.float64) / NS_PER_S
     still = acc.astype(np.float64)
     time_s.setflags(write=False)
     still.setflags(write=False)
     where = f"stored noise window {profile.id}"
-    if contract.noise_problems(
+    problems = contract.noise_problems(
         np.column_stack([time_s, still]), where, float(recording.time_s.min())
-    ):
-        return recording
-    return replace(recording, noise=io.NoiseWindow(time_s, still, where))
+    )
+    if problems:
+        return recording, problems
+    return replace(recording, noise=io.NoiseWindow(time_s, still, where)), []
 
 
 def devices_on_probation(

@@ -7,7 +7,10 @@ motion, 2 phones per floor) is assessed directly with
 loopback ports): over HTTP and over zenoh on SQLite, and over zenoh on
 PostgreSQL. The workers must detect the event, end it, assess it, and
 ``GET /v1/buildings/{id}/assessment`` must return a CONTRACT §3 document with
-the direct tag, and every story drift and band edge within 0.5 %.
+the direct tag, and every story drift and band edge within 0.5 %. The same phones
+uploading around their own triggers (``--upload triggered``), over HTTP and over zenoh,
+must get the direct tag and story drifts within :data:`TRIGGERED_REL`; over zenoh with one
+phone more that lies still, never triggers and is named on its floor with the reason.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import shutil
 import time
 from importlib import resources
 
@@ -76,7 +80,14 @@ def direct(sim_folder) -> dict:
 
 
 def serve_and_replay(
-    sim_folder, tmp_path, database_url, transport, chain_processes, exports=None, **replay_kw
+    sim_folder,
+    tmp_path,
+    database_url,
+    transport,
+    chain_processes,
+    exports=None,
+    n_devices=10,
+    **replay_kw,
 ) -> dict:
     """Replay into a served store; the assessment document (and ``exports``, when a dict is
     given, the building's miniSEED fetched before the service stops)."""
@@ -98,7 +109,7 @@ def serve_and_replay(
             speed="max",
             **replay_kw,
         )
-        assert report.devices == 10 and report.chunks > 0
+        assert report.devices == n_devices and report.chunks > 0
         deadline = time.monotonic() + ASSESSMENT_TIMEOUT_S
         while time.monotonic() < deadline:
             r = httpx.get(f"{svc.url}/v1/buildings/demo-hall/assessment")
@@ -193,8 +204,19 @@ def test_the_service_sees_all_of_a_folder_whose_quiet_outlasts_the_detrigger(
 
 TRIGGERED_REL = 0.07
 """Phones uploading around their own triggers against the same phones streaming. Measured
-on this folder: stories 2-3 within 0.5 %, story 1 5.9 % (the shaking window starts 0.35 s
-later, found on the floors' fused stillness from noise windows); issue 21 asks for 2 %."""
+on this folder, over HTTP and over zenoh alike: stories 2-3 within 0.5 %, story 1 5.9 % (the
+shaking window starts 0.35 s later, found on the floors' fused stillness from noise
+windows); issue 21 asks for 2 %."""
+
+
+def check_triggered_answer(served: dict, direct: dict) -> None:
+    """The streamed tag, and every story drift within :data:`TRIGGERED_REL`."""
+    assert served["tag"] == direct["tag"]
+    for got, want in zip(served["stories"], direct["stories"], strict=True):
+        if want["peak_idr"] is None:
+            assert got["peak_idr"] is None, got
+        else:
+            assert got["peak_idr"] == pytest.approx(want["peak_idr"], rel=TRIGGERED_REL), got
 
 
 def test_phones_uploading_around_their_trigger_get_the_streamed_answer(
@@ -209,12 +231,54 @@ def test_phones_uploading_around_their_trigger_get_the_streamed_answer(
         upload="triggered",
         pre_trigger_s=2.0,
     )
-    assert served["tag"] == direct["tag"]
-    for got, want in zip(served["stories"], direct["stories"], strict=True):
-        if want["peak_idr"] is None:
-            assert got["peak_idr"] is None, got
-        else:
-            assert got["peak_idr"] == pytest.approx(want["peak_idr"], rel=TRIGGERED_REL), got
+    check_triggered_answer(served, direct)
+
+
+STILL_PHONE = "demo-hall-f2-p10"
+"""A phone beside ``demo-hall-f2-p04`` that lies still through the shaking: it never triggers."""
+
+
+def with_a_still_phone(sim_folder, out):
+    """A copy of ``sim_folder`` with :data:`STILL_PHONE` added: ``demo-hall-f2-p04``'s
+    stamps, its first 10 s's mean and scatter throughout, so its own trigger never fires."""
+    shutil.copytree(sim_folder, out)
+    mate = np.loadtxt(out / "demo-hall-f2-p04.csv", delimiter=",", skiprows=1)
+    quiet = mate[:, 0] < mate[0, 0] + 10.0
+    rng = np.random.default_rng(10)
+    acc = mate[quiet, 1:].mean(axis=0) + rng.normal(
+        0.0, mate[quiet, 1:].std(axis=0), (mate.shape[0], 3)
+    )
+    rows = [
+        f"{t:.6f},{a[0]:.4f},{a[1]:.4f},{a[2]:.4f}" for t, a in zip(mate[:, 0], acc, strict=True)
+    ]
+    header = "time_s,ax_mps2,ay_mps2,az_mps2\n"
+    (out / f"{STILL_PHONE}.csv").write_text(header + "\n".join(rows) + "\n")
+    meta = json.loads((out / "demo-hall-f2-p04.json").read_text())
+    (out / f"{STILL_PHONE}.json").write_text(json.dumps({**meta, "device_id": STILL_PHONE}))
+    return out
+
+
+def test_phones_uploading_around_their_trigger_over_zenoh_get_the_streamed_answer(
+    sim_folder, direct, tmp_path
+):
+    """Over zenoh as over HTTP; a phone that sent its noise window and never triggered is
+    named on its floor with the reason, not left out silently."""
+    folder = with_a_still_phone(sim_folder, tmp_path / "demo-hall")
+    served = serve_and_replay(
+        folder,
+        tmp_path,
+        f"sqlite:///{tmp_path / 'q.db'}",
+        "zenoh",
+        chain_processes=0,
+        n_devices=11,
+        upload="triggered",
+        pre_trigger_s=2.0,
+    )
+    check_triggered_answer(served, direct)
+    floor = served["floors"][2]
+    assert STILL_PHONE not in floor["devices_used"]
+    (reason,) = [r["reason"] for r in floor["devices_rejected"] if r["device_id"] == STILL_PHONE]
+    assert "only a noise window" in reason and "did not trigger" in reason, reason
 
 
 def test_replay_over_zenoh_on_sqlite_with_the_process_pool(sim_folder, direct, tmp_path):

@@ -10,13 +10,16 @@ import pytest
 
 from clients.replay import (
     POST_SHAKING_S,
+    Phone,
     ReplayError,
     chunk_frames,
+    confirm_noise_all,
     noise_frame,
     replay,
     to_ns,
     upload_window,
 )
+from protocol.senders import DeviceRef
 from protocol.wire import decode_frame, decode_payload
 from service.demo import free_port
 from service.serve import Service
@@ -273,3 +276,35 @@ def stored_stamps_or_none(svc, device_id: str):
 def test_bad_upload_settings_are_refused(tmp_path, kwargs, match):
     with pytest.raises(ReplayError, match=match):
         replay(tmp_path, transport="memory", api="http://127.0.0.1:9", admin_key="k", **kwargs)
+
+
+class NoiseLost:
+    """A sender whose service stored the noise window of ``kept`` only."""
+
+    def __init__(self, kept: str) -> None:
+        self.kept = kept
+
+    def confirm_noise(self, device, *, timeout_s):
+        return device.device_id == self.kept
+
+    def refusals(self, device):
+        return [
+            {"kind": "chunk", "code": "rate_limited", "detail": "slow down", "seq": 3},
+            {"kind": "noise", "code": "stamp_future", "detail": "stamps ahead", "seq": None},
+        ]
+
+
+def test_a_noise_window_not_stored_fails_the_replay_with_the_services_reason():
+    time_ns, acc, _ = _shaken()
+    frame = noise_frame("p", time_ns.astype(np.int64), acc, 10.0)
+    phones = [
+        Phone(DeviceRef(d, "b17", 0, "t"), frame if d != "b17-f0-none" else None, [])
+        for d in ("b17-f0-kept", "b17-f0-lost", "b17-f0-none")
+    ]
+    with pytest.raises(ReplayError) as err:
+        confirm_noise_all(NoiseLost("b17-f0-kept"), phones, "zenoh")
+    # the phone that sent none is not asked about; only the noise refusal is quoted
+    assert str(err.value) == (
+        "over zenoh: b17-f0-lost: its noise window was not stored; the service said: "
+        "stamp_future: stamps ahead"
+    )

@@ -96,8 +96,11 @@ def test_a_key_that_is_not_the_tokens_device_is_refused(loopback):
     phone.send_chunks(right, [make_frame("b17-f2-p02", 3)])
     assert wait_for(lambda: stored(sessions, "b17-f2-p02") == [3])
     assert stored(sessions, "b17-f1-p01") == []
-    # noise has a subscriber (and a thread) of its own: wait for it separately
-    assert wait_for(lambda: phone.status(right)["noise_stored"])
+    # noise has a subscriber (and a thread) of its own: confirmed separately
+    assert phone.confirm_noise(right, timeout_s=WAIT_S)
+    assert not phone.confirm_noise(
+        DeviceRef("b17-f1-p01", "b17", 1, tokens["b17-f1-p01"]), timeout_s=0.2
+    )
     status = phone.status(right)
     assert status["stored_seqs"] == [[3, 3]]
     assert [r["code"] for r in status["rejected"]] == ["key_mismatch", "device_mismatch"]
