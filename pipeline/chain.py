@@ -241,6 +241,7 @@ def assess(
             **provenance.per_axis(plans, [restored for _, restored in done]),
             "phones": [provenance.phone(p) for p in phones],
             "unreadable": [{"stem": s, "reason": r} for s, r in reading.failures],
+            "notes": [{"stem": s, "reason": r} for s, r in reading.notes],
             "floors": floor_info,
             "timings_s": clock.totals(),
         },

@@ -17,8 +17,13 @@ differently as f nears their modes (differing periods), biasing the angle by up 
 not isotropic, which is why the band's top is a fraction of f1; a torsional floor adds
 ``r theta''`` (distance from the centre of twist times the twist acceleration), which is
 no rotation of the ground's record; a soft first story lowers f1 and so narrows the
-band; a tall building (f1 well under 1 Hz) leaves little shaking in it. A floor whose
-band holds no usable shaking gets a reason, never a silent heading.
+band; a tall building (f1 well under 1 Hz) leaves little shaking in it. So each floor is
+also compared with the next floor down in a band reaching past the first mode
+(``adjacent_fraction`` of f1): up to the second mode two neighbouring floors move in
+phase, both swaying in the first mode's shape, whose ratio between them differs little
+between the two axes, and the mode's resonance gives the band its shaking; the floors are
+then tied to the base through the chain of neighbours, the errors adding along it. A
+floor whose bands hold no usable shaking gets a reason, never a silent heading.
 
 A compass is only a prior (``compass_sd_deg``; indoors tens of degrees off, steel frames
 bend it): the data relations and the compasses (one unknown common offset: the reference
@@ -29,6 +34,7 @@ being about the compass's, reported with a reason.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -64,15 +70,18 @@ class HeadingSettings:
 
     ``floor_band_hz``: where floor mates are compared. ``quasi_static_low_hz`` and
     ``quasi_static_fraction`` (of the first mode's frequency): the band where floors are
-    compared with the base floor (module docstring). ``compass_sd_deg``: a compass's
-    error, indoors. ``max_relation_sd_deg``: a data relation less certain than this is
-    not used. ``max_sd_deg``: a heading less certain than this is reported with a reason.
+    compared with the base floor; ``adjacent_fraction`` (of it): the top of the band where
+    each floor is compared with the next one down (module docstring).
+    ``compass_sd_deg``: a compass's error, indoors. ``max_relation_sd_deg``: a data
+    relation less certain than this is not used. ``max_sd_deg``: a heading less certain
+    than this is reported with a reason.
     ``robust_c``, ``block_s``, ``min_coherence``: :func:`pipeline.orientation.relative_heading`.
     """
 
     floor_band_hz: tuple[float, float] = (0.1, 10.0)
     quasi_static_low_hz: float = 0.1
     quasi_static_fraction: float = 0.35
+    adjacent_fraction: float = 1.5
     compass_sd_deg: float = 30.0
     max_relation_sd_deg: float = 20.0
     max_sd_deg: float = 10.0
@@ -95,6 +104,8 @@ class HeadingSettings:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.adjacent_fraction > 0:
+            raise ValueError(f"adjacent_fraction must be positive, got {self.adjacent_fraction}")
         if not 0 < self.quasi_static_fraction < 1:
             raise ValueError(
                 f"quasi_static_fraction must be in (0, 1), got {self.quasi_static_fraction}"
@@ -245,13 +256,15 @@ def building_headings(
     qs_text = f"{qs_band[0]:g}-{qs_band[1]:g} Hz"
     if base is not None:
         relations[base] = FloorRelation(base, floors[base].reference, None)
-        qs_empty = not qs_band[0] < min(qs_band[1], 0.45 * fs)
+        # a band under an octave holds too few independent samples for its sd to be
+        # trusted (a tall building's quasi-static band): the neighbours tie its floors
+        qs_empty = not 2.0 * qs_band[0] <= min(qs_band[1], 0.45 * fs)
         base_qs = None if qs_empty else band_pass_horizontal(floors[base].mean_m_s2, fs, qs_band)
         for floor, fl in floors.items():
             if floor == base:
                 continue
             if base_qs is None:
-                reason = f"the quasi-static band {qs_text} is empty"
+                reason = f"the quasi-static band {qs_text} is under an octave"
                 rel = None
             else:
                 w = fl.weight * floors[base].weight
@@ -263,6 +276,7 @@ def building_headings(
             else:
                 why[fl.reference] = f"floor {floor} against floor {base}: {reason}"
             relations[floor] = FloorRelation(floor, fl.reference, rel, reason)
+        _adjacent_relations(floors, fs, first_mode_hz, settings, pairs, why)
 
     compass: dict[str, float] = {}
     for p in phones:
@@ -292,6 +306,37 @@ def _align(settings: HeadingSettings) -> dict[str, float]:
         "block_s": settings.block_s,
         "min_coherence": settings.min_coherence,
     }
+
+
+def _adjacent_relations(
+    floors: dict[int, _Floor],
+    fs: float,
+    first_mode_hz: float,
+    settings: HeadingSettings,
+    pairs: list[tuple[str, str, float, float]],
+    why: dict[str, str],
+) -> None:
+    """Each floor's mean record against the next floor down with one, in the band from
+    ``quasi_static_low_hz`` to ``adjacent_fraction * first_mode_hz`` (module docstring),
+    appended to ``pairs`` where it holds. A reason already given for a floor's reference
+    (its quasi-static relation to the base) is kept only if this one fails too."""
+    band = (settings.quasi_static_low_hz, settings.adjacent_fraction * first_mode_hz)
+    if not band[0] < min(band[1], 0.45 * fs):
+        return
+    text = f"{band[0]:g}-{min(band[1], 0.45 * fs):g} Hz"
+    order = sorted(floors)
+    passed = {f: band_pass_horizontal(floors[f].mean_m_s2, fs, band) for f in order}
+    for lower, upper in itertools.pairwise(order):
+        w = floors[lower].weight * floors[upper].weight
+        rel = align_band_passed(passed[lower], passed[upper], w, fs, band_text=text,
+                                **_align(settings))  # fmt: skip
+        reason = _relation_reason(rel, settings)
+        ref = floors[upper].reference
+        if reason is None:
+            pairs.append((floors[lower].reference, ref, rel.angle_rad, rel.sd_rad))
+            why.pop(ref, None)
+        elif ref in why:
+            why[ref] += f"; against floor {lower}: {reason}"
 
 
 def _relation_reason(rel: RelativeHeading, settings: HeadingSettings) -> str | None:

@@ -256,21 +256,12 @@ def orient_phones(
     heading_settings = HeadingSettings(
         compass_sd_deg=settings.compass_sd_deg, max_sd_deg=settings.max_heading_sd_deg
     )
-    qs_band = (
-        heading_settings.quasi_static_low_hz,
-        heading_settings.quasi_static_fraction * (first_mode or 0.0),
-    )
-    if len(refs) > 1 and qs_band[0] < qs_band[1]:
-        base = refs[min(refs)]
-        qs = {
-            f: _complex(band_pass_horizontal(records[r], fs, qs_band), weights[r])
-            for f, r in refs.items()
-        }
-        for f, ref in refs.items():
-            if ref != base:
-                floor_lag, _ = _lag(qs[f], qs[min(refs)], max_lag, fs, cfg.sync.ntp_sd_s)
-                for i in by_floor[f]:
-                    lags[i] += floor_lag
+    # floors on one time base by their phones' own clocks: most are NTP-synced, so a
+    # floor's median lag against its reference is where its reference's clock is off
+    for members in by_floor.values():
+        shift = float(np.median([lags[i] for i in members]))
+        for i in members:
+            lags[i] -= shift
     inputs = []
     for i in range(len(phones)):
         shifted = np.column_stack([_advance(records[i][:, c], lags[i]) for c in (0, 1)])

@@ -488,3 +488,30 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
     filled, _ = floor_displacements(noisy, measured, off_plan)
     idr = drift.story_drift_ratios(filled.disp_m, heights)
     assert uncertainty.noise_peak_bias([idr], measured, [off_plan])[0] == 0.0
+
+
+def test_phones_all_turned_by_one_unknown_angle_give_the_same_drifts(tmp_path, full_folder, full):
+    """Rotation invariance of peak_idr: every phone of the building turned by 127 deg in
+    its own plane (and told nobody) is assessed as the phones lying along the axes.
+    Measured: +0.1, +0.7, -0.1 % (the denoising and slip detection work per axis)."""
+    import shutil
+
+    folder, _ = full_folder
+    streamed, _ = full
+    turned = tmp_path / "turned"
+    shutil.copytree(folder, turned, ignore=shutil.ignore_patterns("truth"))
+    c, s = np.cos(np.radians(127.0)), np.sin(np.radians(127.0))
+    for csv in sorted(turned.glob("*.csv")):
+        data = np.loadtxt(csv, delimiter=",", skiprows=1)
+        x, y = data[:, 1].copy(), data[:, 2].copy()
+        data[:, 1], data[:, 2] = c * x - s * y, s * x + c * y
+        header = csv.read_text().splitlines()[0]
+        np.savetxt(csv, data, delimiter=",", header=header, comments="", fmt="%.6f")
+    result = assess_folder(turned)
+    assert result["tag"] == streamed["tag"]
+    for ours, theirs in zip(streamed["stories"], result["stories"], strict=True):
+        assert theirs["peak_idr"] == pytest.approx(ours["peak_idr"], rel=0.02)
+    headings = [p["heading_deg"] for p in result["provenance"]["phones"]]
+    assert all(h is not None for h in headings)
+    # the frame is the reference phone's, so the headings are the unturned ones: near 0
+    assert max(min(h, 360.0 - h) for h in headings) < 3.0

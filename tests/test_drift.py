@@ -7,6 +7,7 @@ from pipeline.drift import (
     fill_missing_floors,
     floor_elevations_m,
     peak_abs,
+    peak_length,
     story_drift_ratios,
     story_sources,
 )
@@ -52,3 +53,18 @@ def test_drift_ratio_definition():
     np.testing.assert_allclose(peak_abs(np.array([[0.1, np.nan], [-0.3, np.nan]])), [0.3, np.nan])
     with pytest.raises(ValueError, match="need 6 floors"):
         story_drift_ratios(np.zeros((2, 4)), HEIGHTS)
+
+
+def test_the_peak_length_of_a_drift_vector():
+    t = np.linspace(0.0, 2.0 * np.pi, 2001)[:, None]
+    # a story whirling on a 3:4 ellipse: its length peaks at 4, neither component's peak
+    # nor their sum
+    x, y = 3.0 * np.cos(t), 4.0 * np.sin(t)
+    assert peak_length([x, y])[0] == pytest.approx(4.0, abs=1e-6)
+    # along one axis it is the absolute peak, exactly
+    np.testing.assert_array_equal(peak_length([x]), peak_abs(x))
+    # the length of two in-phase components is their hypot
+    assert peak_length([x, x])[0] == pytest.approx(3.0 * np.sqrt(2.0))
+    # a story unknown on both axes stays unknown
+    unknown = np.full((5, 1), np.nan)
+    assert np.isnan(peak_length([unknown, unknown])[0])

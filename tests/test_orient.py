@@ -134,12 +134,15 @@ def test_a_floor_swaying_at_one_mode_is_placed_where_the_clocks_agree():
 def test_headings_of_turned_tilted_and_late_phones_are_recovered():
     base = ground(7)
     upper = floor_motion(base, 1.6)
-    truth = {"g0": 0.0, "g1": 131.0, "u0": -62.0, "u1": 17.0}
+    # each floor has one phone whose clock is far off (most are NTP-synced to 20 ms)
+    truth = {"g0": 0.0, "g1": 131.0, "g2": 250.0, "u0": -62.0, "u1": 17.0, "u2": 95.0}
     recordings = [
         phone("g0", 0, base, truth["g0"], seed=1),
         phone("g1", 0, base, truth["g1"], tilt_axis=(0.0, 1.0, 0.05), lag_s=0.43, seed=2),
-        phone("u0", 1, upper, truth["u0"], lag_s=-0.21, seed=3),
-        phone("u1", 1, upper, truth["u1"], tilt_axis=(-0.1, 0.05, 1.0), lag_s=0.05, seed=4),
+        phone("g2", 0, base, truth["g2"], lag_s=0.01, seed=5),
+        phone("u0", 1, upper, truth["u0"], lag_s=-0.61, seed=3),
+        phone("u1", 1, upper, truth["u1"], tilt_axis=(-0.1, 0.05, 1.0), lag_s=0.02, seed=4),
+        phone("u2", 1, upper, truth["u2"], lag_s=-0.015, seed=6),
     ]
     found, alignment = run(recordings)
     assert alignment.frame == "reference-phone"
