@@ -17,12 +17,16 @@ differently as f nears their modes (differing periods), biasing the angle by up 
 not isotropic, which is why the band's top is a fraction of f1; a torsional floor adds
 ``r theta''`` (distance from the centre of twist times the twist acceleration), which is
 no rotation of the ground's record; a soft first story lowers f1 and so narrows the
-band; a tall building (f1 well under 1 Hz) leaves little shaking in it. So each floor is
-also compared with the next floor down in a band reaching past the first mode
+band; a tall building (f1 well under 1 Hz) leaves little shaking in it; a yielding
+building's drift fills it with motion that is no rotation of the ground's. So each floor
+is first compared with the next floor down in a band reaching past the first mode
 (``adjacent_fraction`` of f1): up to the second mode two neighbouring floors move in
 phase, both swaying in the first mode's shape, whose ratio between them differs little
-between the two axes, and the mode's resonance gives the band its shaking; the floors are
-then tied to the base through the chain of neighbours, the errors adding along it. A
+between the two axes, and the mode's resonance gives the band its shaking (against the
+ground the band stops at ``ground_fraction`` of f1, under the resonance, whose response
+is a quarter period behind the ground's); the floors are
+tied to the base through the chain of neighbours, the errors adding along it. Only a
+floor the chain does not reach is compared with the base in the quasi-static band. A
 floor whose bands hold no usable shaking gets a reason, never a silent heading.
 
 A compass is only a prior (``compass_sd_deg``; indoors tens of degrees off, steel frames
@@ -71,7 +75,8 @@ class HeadingSettings:
     ``floor_band_hz``: where floor mates are compared. ``quasi_static_low_hz`` and
     ``quasi_static_fraction`` (of the first mode's frequency): the band where floors are
     compared with the base floor; ``adjacent_fraction`` (of it): the top of the band where
-    each floor is compared with the next one down (module docstring).
+    each floor is compared with the next one down, ``ground_fraction`` where that is the
+    ground (module docstring).
     ``compass_sd_deg``: a compass's error, indoors. ``max_relation_sd_deg``: a data
     relation less certain than this is not used. ``max_sd_deg``: a heading less certain
     than this is reported with a reason.
@@ -82,6 +87,7 @@ class HeadingSettings:
     quasi_static_low_hz: float = 0.1
     quasi_static_fraction: float = 0.35
     adjacent_fraction: float = 1.5
+    ground_fraction: float = 0.7
     compass_sd_deg: float = 30.0
     max_relation_sd_deg: float = 20.0
     max_sd_deg: float = 10.0
@@ -104,8 +110,9 @@ class HeadingSettings:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not self.adjacent_fraction > 0:
-            raise ValueError(f"adjacent_fraction must be positive, got {self.adjacent_fraction}")
+        for name in ("adjacent_fraction", "ground_fraction"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 < self.quasi_static_fraction < 1:
             raise ValueError(
                 f"quasi_static_fraction must be in (0, 1), got {self.quasi_static_fraction}"
@@ -256,12 +263,20 @@ def building_headings(
     qs_text = f"{qs_band[0]:g}-{qs_band[1]:g} Hz"
     if base is not None:
         relations[base] = FloorRelation(base, floors[base].reference, None)
+        adjacent = _adjacent_relations(floors, fs, first_mode_hz, settings)
+        pairs.extend(p for p, _ in adjacent.values() if p is not None)
+        tied = _components(list(cleaned), pairs)
         # a band under an octave holds too few independent samples for its sd to be
-        # trusted (a tall building's quasi-static band): the neighbours tie its floors
+        # trusted (a tall building's quasi-static band)
         qs_empty = not 2.0 * qs_band[0] <= min(qs_band[1], 0.45 * fs)
         base_qs = None if qs_empty else band_pass_horizontal(floors[base].mean_m_s2, fs, qs_band)
         for floor, fl in floors.items():
             if floor == base:
+                continue
+            if tied[fl.reference] == tied[floors[base].reference]:
+                # tied through its neighbours: the quasi-static relation is not needed,
+                # and a yielding building breaks it (its drift's low band is no rotation)
+                relations[floor] = FloorRelation(floor, fl.reference, None)
                 continue
             if base_qs is None:
                 reason = f"the quasi-static band {qs_text} is under an octave"
@@ -274,9 +289,11 @@ def building_headings(
             if reason is None:
                 pairs.append((floors[base].reference, fl.reference, rel.angle_rad, rel.sd_rad))
             else:
-                why[fl.reference] = f"floor {floor} against floor {base}: {reason}"
+                down = adjacent.get(floor, (None, None))[1]
+                why[fl.reference] = f"floor {floor} against floor {base}: {reason}" + (
+                    f"; against the floor below: {down}" if down else ""
+                )
             relations[floor] = FloorRelation(floor, fl.reference, rel, reason)
-        _adjacent_relations(floors, fs, first_mode_hz, settings, pairs, why)
 
     compass: dict[str, float] = {}
     for p in phones:
@@ -309,34 +326,32 @@ def _align(settings: HeadingSettings) -> dict[str, float]:
 
 
 def _adjacent_relations(
-    floors: dict[int, _Floor],
-    fs: float,
-    first_mode_hz: float,
-    settings: HeadingSettings,
-    pairs: list[tuple[str, str, float, float]],
-    why: dict[str, str],
-) -> None:
+    floors: dict[int, _Floor], fs: float, first_mode_hz: float, settings: HeadingSettings
+) -> dict[int, tuple[tuple[str, str, float, float] | None, str | None]]:
     """Each floor's mean record against the next floor down with one, in the band from
-    ``quasi_static_low_hz`` to ``adjacent_fraction * first_mode_hz`` (module docstring),
-    appended to ``pairs`` where it holds. A reason already given for a floor's reference
-    (its quasi-static relation to the base) is kept only if this one fails too."""
-    band = (settings.quasi_static_low_hz, settings.adjacent_fraction * first_mode_hz)
-    if not band[0] < min(band[1], 0.45 * fs):
-        return
-    text = f"{band[0]:g}-{min(band[1], 0.45 * fs):g} Hz"
-    order = sorted(floors)
-    passed = {f: band_pass_horizontal(floors[f].mean_m_s2, fs, band) for f in order}
-    for lower, upper in itertools.pairwise(order):
+    ``quasi_static_low_hz`` to ``adjacent_fraction * first_mode_hz`` (module docstring):
+    {upper floor: (the pair for the solver, or None; why not, or None)}."""
+    out = {}
+    for lower, upper in itertools.pairwise(sorted(floors)):
+        # against the ground, the floor's own resonance is out of phase with it: stop short
+        top = settings.ground_fraction if lower == 0 else settings.adjacent_fraction
+        band = (settings.quasi_static_low_hz, top * first_mode_hz)
+        if not 2.0 * band[0] <= min(band[1], 0.45 * fs):
+            continue
+        text = f"{band[0]:g}-{min(band[1], 0.45 * fs):g} Hz"
         w = floors[lower].weight * floors[upper].weight
-        rel = align_band_passed(passed[lower], passed[upper], w, fs, band_text=text,
-                                **_align(settings))  # fmt: skip
+        lo, up = (band_pass_horizontal(floors[f].mean_m_s2, fs, band) for f in (lower, upper))
+        rel = align_band_passed(lo, up, w, fs, band_text=text, **_align(settings))
         reason = _relation_reason(rel, settings)
-        ref = floors[upper].reference
-        if reason is None:
-            pairs.append((floors[lower].reference, ref, rel.angle_rad, rel.sd_rad))
-            why.pop(ref, None)
-        elif ref in why:
-            why[ref] += f"; against floor {lower}: {reason}"
+        if reason is not None and lower == 0:  # the ground's band holds too little: widen
+            wide = (band[0], settings.adjacent_fraction * first_mode_hz)
+            text = f"{wide[0]:g}-{min(wide[1], 0.45 * fs):g} Hz"
+            lo, up = (band_pass_horizontal(floors[f].mean_m_s2, fs, wide) for f in (lower, upper))
+            rel = align_band_passed(lo, up, w, fs, band_text=text, **_align(settings))
+            reason = _relation_reason(rel, settings)
+        pair = (floors[lower].reference, floors[upper].reference, rel.angle_rad, rel.sd_rad)
+        out[upper] = (pair, None) if reason is None else (None, reason)
+    return out
 
 
 def _relation_reason(rel: RelativeHeading, settings: HeadingSettings) -> str | None:

@@ -356,9 +356,11 @@ SCOT_SMOOTH_HZ = 0.25
 WHITEN_FLOOR = 1e-3
 """Frequencies whose smoothed power is under this share of the highest are left out of the
 whitened correlation (:func:`_lag`)."""
-PEAK_OVER_FLOOR = 6.0
+PEAK_OVER_FLOOR = 4.5
 """A whitened correlation peak under this many times the correlation's median over all
-lags does not place a record (:func:`_lag`): two phones that follow one floor give 15."""
+lags does not place a record (:func:`_lag`). Measured on bench.assess phones: 11-16 for
+two phones that follow one floor, 6 for a phone whose clock is 0.7 s off on a floor
+swaying mostly in one mode, 3-3.5 for a phone sliding through 7 % of its record."""
 REFINE_S = 0.1
 """The complex correlation's peak is sought this close to the whitened one's: within a
 quarter of the shortest period that carries the floors' motion, so never half a period
@@ -390,8 +392,8 @@ def _lag(
     can whiten to a wrong peak; half a period off, the whitened correlation is low. So is
     it where its peak stands under :data:`PEAK_OVER_FLOOR` times its median over the lags
     (the records share too little to place one against the other): the clocks' lag then.
-    Returns the lag and the whitened correlation's peak (how well the two records agree);
-    (0, 0) when either record is empty."""
+    Returns the lag and the whitened correlation there (how well the two records agree at
+    it); (0, 0) when either record is empty."""
     if not (np.any(z) and np.any(ref)):
         return 0.0, 0.0
     size = 1 << (2 * z.size - 1).bit_length()
@@ -422,7 +424,7 @@ def _lag(
         denom = a - 2 * b + c
         if denom < 0:
             shift = 0.5 * (a - c) / denom
-    return float(k - max_lag + shift), float(whitened.max())
+    return float(k - max_lag + shift), float(whitened[k0 + max_lag])
 
 
 def _smooth_circular(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:
@@ -450,10 +452,20 @@ def _first_mode_hz(
     """The building's first mode from its lowest and highest floors' reference phones: the
     peak of the ratio of their horizontal Fourier amplitudes ``sqrt(|X|^2 + |Y|^2)``
     (which no heading changes; :func:`pipeline.integrate.first_mode_hz`'s transfer
-    function, smoothed over a sixth of an octave, 0.2-5 Hz); None with one floor."""
+    function, smoothed over a sixth of an octave, 0.2-5 Hz) over the shaking (where the
+    bottom record's energy is over a tenth of its peak, 5 s either side); None with one
+    floor or no shaking."""
     if len(refs) < 2:
         return None
     bottom, top = records[refs[min(refs)]], records[refs[max(refs)]]
+    # the shaking only: the stillness's noise would flatten the ratio
+    energy = np.convolve(np.sum(bottom**2, axis=1), np.ones(round(fs)) / round(fs), mode="same")
+    loud = np.flatnonzero(energy > 0.1 * energy.max())
+    if loud.size == 0:
+        return None
+    pad = round(5.0 * fs)
+    span = slice(max(0, loud[0] - pad), loud[-1] + pad)
+    bottom, top = bottom[span], top[span]
     freqs = np.fft.rfftfreq(bottom.shape[0], 1.0 / fs)
     inside = (freqs >= 0.2) & (freqs <= 5.0)
     if not inside.any():

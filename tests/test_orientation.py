@@ -254,7 +254,9 @@ def test_headings_in_the_reference_phones_frame():
     for phone in result.phones:
         assert phone.usable and phone.source == "data"
         error = math.degrees(wrap_angle(phone.heading_rad - (truth[phone.device_id] - offset)))
-        assert abs(error) < 0.1
+        # floors 1 and 2 are tied through each other in a band reaching their modal part,
+        # which amplifies x and y a little differently between them (1.5 vs 1.6 here)
+        assert abs(error) < 0.25
     assert result.of(result.reference_device).heading_rad == 0.0
 
 
