@@ -38,7 +38,12 @@ import numpy as np
 
 from pipeline import consensus, drift, io, provenance, slip
 from pipeline.config import ChainConfig, chain_config
-from pipeline.displacement import Integration, floor_displacements, integration_plan
+from pipeline.displacement import (
+    Integration,
+    first_mode,
+    floor_displacements,
+    integration_plan,
+)
 from pipeline.floors import (
     Columns,
     FloorRecords,
@@ -186,7 +191,8 @@ def assess(
     with clock("integrate"):
         has_phones = stage.columns[0].has_phones(building.n_floors)
         floor_info, measured = coverage(stage.records, has_phones, stage.window, cfg.drift)
-        plans = [_plan(phones, stage, a, measured, building, cfg) for a in range(len(axes))]
+        f1 = _lead_first_mode(stage, measured, building)
+        plans = [_plan(phones, stage, a, measured, building, cfg, f1) for a in range(len(axes))]
         done = [
             floor_displacements(r.acc_m_s2, measured, p, floor_info if a == 0 else None)
             for a, (r, p) in enumerate(zip(stage.records, plans, strict=True))
@@ -557,13 +563,24 @@ def _plan(
     measured: np.ndarray,
     building: Building,
     cfg: ChainConfig,
+    first_mode_hz: float | None,
 ) -> Integration:
     """How steps 5-6 integrate the floors along ``axis`` (:func:`integration_plan`)."""
     stills = [_still(_view(phones[i], axis)) for i in stage.members]
     return integration_plan(
         stage.records[axis].acc_m_s2, stills, stage.columns[axis], measured, stage.window,
-        building.heights_m, cfg,
+        building.heights_m, cfg, first_mode_hz,
     )  # fmt: skip
+
+
+def _lead_first_mode(stage: Stage, measured: np.ndarray, building: Building) -> float | None:
+    """The first mode along the axis the building shook most along, which caps every
+    axis's high-pass corner: an axis with no shaking above its noise shows no mode of its
+    own. None along x alone (the axis finds its own) or with under 2 measured floors."""
+    if len(stage.records) == 1 or measured.sum() < 2:
+        return None
+    acc = stage.records[stage.lead].acc_m_s2[:, measured]
+    return first_mode(acc, stage.window, building.fs)
 
 
 def _restored_anywhere(restored: list) -> np.ndarray | None:

@@ -124,6 +124,7 @@ def highpass_corner(
     window: integrate.ShakingWindow,
     fs: float,
     settings: IntegrateSettings,
+    first_mode_hz: float | None = None,
 ) -> float | None:
     """The building's high-pass corner (Hz) per ``integrate.highpass``: "snr", a number,
     or None; ``floor_acc`` (n, k) the measured floors, bottom to top, ``still_acc`` (m, k)
@@ -134,8 +135,9 @@ def highpass_corner(
     periods, common to all floors, cancel there, and what is left is the
     structure's response and the floors' independent noise, whose density is
     measured in their stillness. The corner is capped at
-    ``corner_cap_f1_fraction`` of the first-mode frequency (from the
-    top-over-bottom transfer function), so that mode is never filtered.
+    ``corner_cap_f1_fraction`` of the first-mode frequency (``first_mode_hz``, else from
+    the top-over-bottom transfer function, :func:`first_mode`), so that mode is never
+    filtered.
     """
     setting = settings.highpass
     if setting is None:
@@ -147,9 +149,15 @@ def highpass_corner(
     drift_acc = np.diff(floor_acc, axis=1)
     psd = integrate.low_band_noise_psd(np.diff(still_acc, axis=1), fs)
     corner = integrate.snr_corner_hz(drift_acc, fs, window, psd)
-    w = slice(window.start, window.end)
-    f1 = integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)
+    f1 = first_mode(floor_acc, window, fs) if first_mode_hz is None else first_mode_hz
     return float(min(corner, settings.corner_cap_f1_fraction * f1))
+
+
+def first_mode(floor_acc: np.ndarray, window: integrate.ShakingWindow, fs: float) -> float:
+    """The first mode (Hz) from the shaking window of the lowest and highest of
+    ``floor_acc``'s columns (:func:`pipeline.integrate.first_mode_hz`)."""
+    w = slice(window.start, window.end)
+    return integrate.first_mode_hz(floor_acc[w, 0], floor_acc[w, -1], fs)
 
 
 def integration_plan(
@@ -160,11 +168,13 @@ def integration_plan(
     window: integrate.ShakingWindow,
     heights_m: np.ndarray,
     cfg: ChainConfig,
+    first_mode_hz: float | None = None,
 ) -> Integration:
     """How steps 5-6 integrate one axis's fused floors ``floor_acc`` (n, n_floors): their
     stillness (the records before the window, or, where the records start shaking, the
     phones' own still samples ``phone_still`` fused, :func:`pipeline.floors.fused_stillness`),
-    the high-pass corner and step 6a's filter."""
+    the high-pass corner (capped by ``first_mode_hz``, else this axis's own first mode)
+    and step 6a's filter."""
     fs = columns.fs
     still = still_records(floor_acc, window)
     if still.shape[0] < (cfg.pre_event.end_s - cfg.pre_event.start_s) * fs:
@@ -173,7 +183,7 @@ def integration_plan(
     corner = None
     if measured.any():
         corner = highpass_corner(
-            floor_acc[:, measured], still[:, measured], window, fs, cfg.integrate
+            floor_acc[:, measured], still[:, measured], window, fs, cfg.integrate, first_mode_hz
         )
     plan = Integration(fs, window, heights_m, corner, cfg.drift, still)
     return replace(plan, height=_height_filter(floor_acc, measured, plan))
