@@ -104,22 +104,20 @@ class MemorySender:
             self._publish(device, CHUNK, frame)
 
     def confirm(self, device: DeviceRef, seqs: set[int], *, timeout_s: float = 0.0) -> set[int]:
-        key = device_key(device.building_id, device.floor, device.device_id, STATUS)
-        try:
-            status = self.transport.query_status(key, token_attachment(device.token))
-        except ServiceError as exc:
-            raise DeliveryError(f"{key}: status refused ({exc.code}): {exc.detail}") from exc
-        self._refusals = status.get("rejected", [])
-        return set(seqs) - expand_ranges(status["stored_seqs"])
+        return set(seqs) - expand_ranges(self._status(device)["stored_seqs"])
 
     def confirm_noise(self, device: DeviceRef, *, timeout_s: float = 0.0) -> bool:
+        return bool(self._status(device)["noise_stored"])
+
+    def _status(self, device: DeviceRef) -> dict:
+        """The device's status from the service's queryable; its refusals kept."""
         key = device_key(device.building_id, device.floor, device.device_id, STATUS)
         try:
             status = self.transport.query_status(key, token_attachment(device.token))
         except ServiceError as exc:
             raise DeliveryError(f"{key}: status refused ({exc.code}): {exc.detail}") from exc
         self._refusals = status.get("rejected", [])
-        return bool(status["noise_stored"])
+        return status
 
     def refusals(self, device: DeviceRef) -> list[dict]:
         return list(self._refusals)
