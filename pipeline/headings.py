@@ -264,7 +264,7 @@ def building_headings(
     if base is not None:
         relations[base] = FloorRelation(base, floors[base].reference, None)
         adjacent = _adjacent_relations(floors, fs, first_mode_hz, settings)
-        pairs.extend(p for p, _ in adjacent.values() if p is not None)
+        pairs.extend(p for found, _ in adjacent.values() for p in found)
         tied = _components(list(cleaned), pairs)
         # a band under an octave holds too few independent samples for its sd to be
         # trusted (a tall building's quasi-static band)
@@ -327,30 +327,38 @@ def _align(settings: HeadingSettings) -> dict[str, float]:
 
 def _adjacent_relations(
     floors: dict[int, _Floor], fs: float, first_mode_hz: float, settings: HeadingSettings
-) -> dict[int, tuple[tuple[str, str, float, float] | None, str | None]]:
+) -> dict[int, tuple[list[tuple[str, str, float, float]], str | None]]:
     """Each floor's mean record against the next floor down with one, in the band from
-    ``quasi_static_low_hz`` to ``adjacent_fraction * first_mode_hz`` (module docstring):
-    {upper floor: (the pair for the solver, or None; why not, or None)}."""
-    out = {}
+    ``quasi_static_low_hz`` to ``adjacent_fraction * first_mode_hz`` and, against the
+    ground, to ``ground_fraction * first_mode_hz`` as well (module docstring): {upper
+    floor: (the pairs for the solver, why there are none or None)}."""
+    out: dict[int, tuple[list[tuple[str, str, float, float]], str | None]] = {}
     for lower, upper in itertools.pairwise(sorted(floors)):
-        # against the ground, the floor's own resonance is out of phase with it: stop short
-        top = settings.ground_fraction if lower == 0 else settings.adjacent_fraction
-        band = (settings.quasi_static_low_hz, top * first_mode_hz)
-        if not 2.0 * band[0] <= min(band[1], 0.45 * fs):
-            continue
-        text = f"{band[0]:g}-{min(band[1], 0.45 * fs):g} Hz"
         w = floors[lower].weight * floors[upper].weight
-        lo, up = (band_pass_horizontal(floors[f].mean_m_s2, fs, band) for f in (lower, upper))
-        rel = align_band_passed(lo, up, w, fs, band_text=text, **_align(settings))
-        reason = _relation_reason(rel, settings)
-        if reason is not None and lower == 0:  # the ground's band holds too little: widen
-            wide = (band[0], settings.adjacent_fraction * first_mode_hz)
-            text = f"{wide[0]:g}-{min(wide[1], 0.45 * fs):g} Hz"
-            lo, up = (band_pass_horizontal(floors[f].mean_m_s2, fs, wide) for f in (lower, upper))
+        refs = (floors[lower].reference, floors[upper].reference)
+        found = []
+        # against the ground the wide band holds the floor's resonance, a quarter period
+        # behind the ground: compared under it too, and both kept where they agree
+        fractions = [settings.adjacent_fraction]
+        if lower == 0:
+            fractions.append(settings.ground_fraction)
+        for fraction in fractions:
+            band = (settings.quasi_static_low_hz, fraction * first_mode_hz)
+            if not 2.0 * band[0] <= min(band[1], 0.45 * fs):
+                continue
+            text = f"{band[0]:g}-{min(band[1], 0.45 * fs):g} Hz"
+            lo, up = (band_pass_horizontal(floors[f].mean_m_s2, fs, band) for f in (lower, upper))
             rel = align_band_passed(lo, up, w, fs, band_text=text, **_align(settings))
-            reason = _relation_reason(rel, settings)
-        pair = (floors[lower].reference, floors[upper].reference, rel.angle_rad, rel.sd_rad)
-        out[upper] = (pair, None) if reason is None else (None, reason)
+            found.append((rel, _relation_reason(rel, settings)))
+        usable = [rel for rel, reason in found if reason is None]
+        if len(usable) == 2:
+            wide, under = usable
+            apart = abs(float(wrap_angle(wide.angle_rad - under.angle_rad)))
+            if apart > 3.0 * math.hypot(wide.sd_rad, under.sd_rad):
+                usable = [wide]  # a yielding first story breaks the low band: the wide one
+        pairs = [(*refs, rel.angle_rad, rel.sd_rad) for rel in usable]
+        why_not = None if usable else "; ".join(r for _, r in found if r) or None
+        out[upper] = (pairs, why_not)
     return out
 
 
