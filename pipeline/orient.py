@@ -27,10 +27,12 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import signal
 from scipy.ndimage import binary_dilation
 
 from pipeline import integrate
 from pipeline.config import ChainConfig
+from pipeline.filters import butter_sos
 from pipeline.headings import BuildingHeadings, HeadingInput, HeadingSettings, building_headings
 from pipeline.orientation import (
     Leveling,
@@ -236,6 +238,7 @@ def orient_phones(
         w[s - k0 : s - k0 + h.shape[0]] = ok
         records.append(rec)
         weights.append(w)
+    records, weights, fs = _decimated(records, weights, fs)
 
     max_lag = round(cfg.sync.max_offset_s * fs)
     by_floor: dict[int, list[int]] = {}
@@ -293,6 +296,27 @@ def orient_phones(
         first_mode_hz=first_mode,
         lags_s={d: round(float(lag / fs), 4) for d, lag in zip(device_ids, lags, strict=True)},
     )
+
+
+ORIENT_FS_HZ = 50.0
+"""The rate the orientation step works at: its bands end at 10 Hz."""
+
+
+def _decimated(
+    records: list[np.ndarray], weights: list[np.ndarray], fs: float
+) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+    """The records low-passed (zero phase, under 0.4 of the new rate) and kept every
+    ``fs / ORIENT_FS_HZ``-th sample, a sample's weight the least over the ones it stands
+    for; the new rate."""
+    q = max(1, math.floor(fs / ORIENT_FS_HZ))
+    if q == 1:
+        return records, weights, fs
+    rate = fs / q
+    sos = butter_sos(4, 0.4 * rate, btype="lowpass", fs=fs)
+    m = records[0].shape[0] // q
+    out_r = [signal.sosfiltfilt(sos, r, axis=0)[: m * q : q] for r in records]
+    out_w = [w[: m * q].reshape(m, q).min(axis=1) for w in weights]
+    return out_r, out_w, rate
 
 
 def _floor_lags(
