@@ -470,6 +470,11 @@ def _advance(x: np.ndarray, samples: float) -> np.ndarray:
     return np.interp(pos, np.arange(n), x, left=0.0, right=0.0)
 
 
+STRONG_SHARE = 0.25
+"""The first mode is sought where the top floor's amplitude is at least this share of its
+highest (:func:`_first_mode_hz`)."""
+
+
 def _first_mode_hz(
     records: list[np.ndarray], floors: list[int], refs: dict[int, int], fs: float
 ) -> float | None:
@@ -477,8 +482,9 @@ def _first_mode_hz(
     peak of the ratio of their horizontal Fourier amplitudes ``sqrt(|X|^2 + |Y|^2)``
     (which no heading changes; :func:`pipeline.integrate.first_mode_hz`'s transfer
     function, smoothed over a sixth of an octave, 0.2-5 Hz) over the shaking (where the
-    bottom record's energy is over a tenth of its peak, 5 s either side); None with one
-    floor or no shaking."""
+    bottom record's energy is over a tenth of its peak, 5 s either side) and the
+    frequencies where the top floor shakes (:data:`STRONG_SHARE`); None with one floor or
+    no shaking."""
     if len(refs) < 2:
         return None
     bottom, top = records[refs[min(refs)]], records[refs[max(refs)]]
@@ -499,5 +505,8 @@ def _first_mode_hz(
         spectrum = np.abs(np.fft.rfft(h, axis=0))
         return integrate.octave_smooth(freqs, np.hypot(spectrum[:, 0], spectrum[:, 1]), 1 / 6)
 
-    ratio = amplitude(top)[inside] / np.maximum(amplitude(bottom)[inside], 1e-12)
+    upper = amplitude(top)[inside]
+    ratio = upper / np.maximum(amplitude(bottom)[inside], 1e-12)
+    # where the top floor hardly moves the ratio is of noises: only where it shakes
+    ratio[upper < STRONG_SHARE * upper.max()] = 0.0
     return float(freqs[inside][np.argmax(ratio)])
