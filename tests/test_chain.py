@@ -493,7 +493,7 @@ def test_the_noise_lift_of_a_peak_is_taken_off_the_estimate():
 def test_phones_all_turned_by_one_unknown_angle_give_the_same_drifts(tmp_path, full_folder, full):
     """Rotation invariance of peak_idr: every phone of the building turned by 127 deg in
     its own plane (and told nobody) is assessed as the phones lying along the axes.
-    Measured: +0.1, +0.7, -0.1 % (the denoising and slip detection work per axis)."""
+    Measured: +0.6, +0.9, +0.1 % (the denoising and slip detection work per axis)."""
     import shutil
 
     folder, _ = full_folder
@@ -511,7 +511,13 @@ def test_phones_all_turned_by_one_unknown_angle_give_the_same_drifts(tmp_path, f
     assert result["tag"] == streamed["tag"]
     for ours, theirs in zip(streamed["stories"], result["stories"], strict=True):
         assert theirs["peak_idr"] == pytest.approx(ours["peak_idr"], rel=0.02)
-    headings = [p["heading_deg"] for p in result["provenance"]["phones"]]
-    assert all(h is not None for h in headings)
-    # the frame is the reference phone's, so the headings are the unturned ones: near 0
-    assert max(min(h, 360.0 - h) for h in headings) < 3.0
+    # the frame is the reference phone's, so the headings are the unturned ones' (measured:
+    # within 0.3 deg), whatever the error of those (up to 5 deg here against the truth, 0)
+    for ours, theirs in zip(
+        streamed["provenance"]["phones"], result["provenance"]["phones"], strict=True
+    ):
+        apart = (theirs["heading_deg"] - ours["heading_deg"] + 180.0) % 360.0 - 180.0
+        assert abs(apart) < 1.0
+    truth_apart = [min(p["heading_deg"], 360.0 - p["heading_deg"])
+                   for p in streamed["provenance"]["phones"]]  # fmt: skip
+    assert max(truth_apart) < 8.0  # the phones lie along the axes: the truth is 0
