@@ -6,19 +6,20 @@ CONTRACT §1 (v2) promises nothing about how a phone lies. Each phone is
    holder included: :func:`pipeline.orientation.level_from_still`), before step 1, so
    the denoising and the slip detection see the horizontal plane;
 2. turned about the vertical into one building frame (:func:`orient_phones`), after
-   the slip detection (its sliding samples are left out). The phones' clocks are not
-   yet known here (step 2 comes after), so the records are first put on one time base
-   by the lag that maximises the magnitude of their complex cross-correlation: with
-   ``z = a_x + i a_y`` a phone turned by ``theta`` reads ``e^(-i theta) Z`` of the
-   floor's motion ``Z``, so ``|sum z_p(t + tau) conj(z_q(t))|`` does not depend on
-   either heading and peaks at the clocks' difference. Within a floor the phones are
-   compared in the floor band, across floors each floor's reference phone with the base
-   floor's in the quasi-static band (:mod:`pipeline.headings`, whose estimate on that
-   common time base gives the headings and their sd).
+   the slip detection (its sliding samples are left out), at :data:`ORIENT_FS_HZ`. The
+   phones' clocks are not yet known here (step 2 comes after), so floor mates are first
+   put on one time base by the lag that maximises the magnitude of their complex
+   cross-correlation: with ``z = a_x + i a_y`` a phone turned by ``theta`` reads
+   ``e^(-i theta) Z`` of the floor's motion ``Z``, so ``|sum z_p(t + tau) conj(z_q(t))|``
+   does not depend on either heading and peaks at the clocks' difference (whitened,
+   with the NTP clocks as tie-breaker: :func:`_lag`); each floor's time base is its
+   phones' median clock. :func:`pipeline.headings.building_headings` then gives the
+   headings and their sd on that common time base: floor mates against each other,
+   each floor against the next one down, the compasses as priors.
 
-A phone whose heading the data cannot give (no floor mate and no usable shaking in the
-quasi-static band, and no compass to fall back on within ``orient.max_heading_sd_deg``)
-is rejected with the reason, never used at a guessed heading.
+A phone whose heading the data cannot give (no floor mate or neighbouring floor it
+agrees with, and no compass to fall back on within ``orient.max_heading_sd_deg``) is
+rejected with the reason, never used at a guessed heading.
 """
 
 from __future__ import annotations
