@@ -118,10 +118,6 @@ class Stage:
         energy = [float(np.nansum(r.acc_m_s2[w] ** 2)) for r in self.records]
         return int(np.argmax(energy))
 
-    def with_usable(self, usable: np.ndarray, records: tuple[FloorRecords, ...]) -> Stage:
-        columns = tuple(replace(c, usable=usable) for c in self.columns)
-        return replace(self, columns=columns, records=records)
-
 
 def assess_folder(folder: str | Path, config: dict | ChainConfig | None = None) -> dict:
     """Read a contract folder and assess it (see :func:`assess`)."""
@@ -553,7 +549,7 @@ def _refuse_unusable(
     with clock("fuse"):
         columns = tuple(replace(c, usable=usable) for c in stage.columns)
         records = fuse_and_bridge_axes(columns, building.n_floors, building.heights_m, cfg)
-    return out, stage.with_usable(usable, records)
+    return out, replace(stage, columns=columns, records=records)
 
 
 def _plan(
